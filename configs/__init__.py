@@ -1,0 +1,1 @@
+"""Model configurations and pipeline/training settings shipped as TOML (installed as event3r_stream.configs)."""

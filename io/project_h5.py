@@ -1,0 +1,258 @@
+"""The project's HDF5 event file (``format = "event3r-stream/1"``): reader and streaming writer.
+
+Layout (ARCHITECTURE.md, documented in docs/formats.md): ``events/{x,y,t,p}``, ``ms_to_idx``
+(``ms_to_idx[i]`` is the first event with ``t >= t_offset_us + 1000 i``, attribute
+``t_offset_us``; the last entry is the event count), ``calibration/{K,dist,resolution}``
+(attribute ``model``), optional ``groundtruth/{poses,depth,depth_t}``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator
+
+import h5py
+import numpy as np
+
+from ..camera import Camera
+from ..errors import InputError
+from ..events import P_DTYPE, T_DTYPE, X_DTYPE, Events
+from .files import commit, temp_sibling
+from .recording import DEFAULT_CHUNK_EVENTS, GroundTruth, Recording, register_format
+
+FORMAT = "event3r-stream/1"
+_EVENT_FIELDS = {"x": X_DTYPE, "y": X_DTYPE, "t": T_DTYPE, "p": P_DTYPE}
+_H5_CHUNK = 1 << 18
+
+
+@register_format
+class ProjectH5Recording(Recording):
+    """Reader of the project format: seeks through ``ms_to_idx``, reads contiguous slices."""
+
+    format = "project-h5"
+    suffixes = (".h5", ".hdf5")
+
+    def __init__(self, path: str | Path):
+        super().__init__(path)
+        try:
+            self._file = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise InputError(self.path, f"cannot open as HDF5 ({_reason(exc)})") from None
+        f = self._file
+        try:
+            if f.attrs.get("format") != FORMAT:
+                raise InputError(self.path, f"root attribute format is {f.attrs.get('format')!r}, expected {FORMAT!r}")
+            for name in ("events/x", "events/y", "events/t", "events/p", "ms_to_idx", "calibration/K",
+                         "calibration/resolution"):
+                if name not in f:
+                    raise InputError(self.path, "missing dataset", f"/{name}")
+            self._n = len(f["events/t"])
+            if any(len(f[f"events/{k}"]) != self._n for k in "xyp"):
+                raise InputError(self.path, "events/x, y, t, p have different lengths", "/events")
+            self._ms = f["ms_to_idx"][()]
+            self._t_offset = int(f["ms_to_idx"].attrs.get("t_offset_us", 0))
+            w, h = (int(v) for v in f["calibration/resolution"][()])
+            dist = f["calibration/dist"][()] if "calibration/dist" in f else np.zeros(5)
+            model = f["calibration"].attrs.get("model", "radtan")
+            self.camera = Camera(f["calibration/K"][()], w, h, dist, str(model))
+            self.groundtruth = self._groundtruth()
+        except InputError:
+            f.close()
+            raise
+        except (OSError, KeyError, ValueError) as exc:
+            f.close()
+            raise InputError(self.path, f"damaged file ({_reason(exc)})") from None
+
+    @classmethod
+    def sniff(cls, path: Path) -> bool:
+        if not path.is_file() or not h5py.is_hdf5(path):
+            return False
+        try:
+            with h5py.File(path, "r") as f:
+                return f.attrs.get("format") == FORMAT
+        except OSError:
+            return False
+
+    @property
+    def sensor_size(self) -> tuple[int, int]:
+        return self.camera.width, self.camera.height
+
+    def event_count(self) -> int:
+        return self._n
+
+    def time_range(self) -> tuple[int, int]:
+        if self._n == 0:
+            raise InputError(self.path, "the file holds no events")
+        t = self._file["events/t"]
+        return int(t[0]), int(t[self._n - 1])
+
+    def index_at(self, t_us: int | None, default: int) -> int:
+        """Index of the first event with ``t >= t_us``."""
+        if t_us is None:
+            return default
+        ms = (int(t_us) - self._t_offset) // 1000
+        if ms < 0:
+            return 0
+        if ms >= len(self._ms) - 1:
+            return self._n
+        lo, hi = int(self._ms[ms]), int(self._ms[ms + 1])
+        return lo + int(np.searchsorted(self._file["events/t"][lo:hi], t_us, side="left"))
+
+    def chunks(
+        self, t_start: int | None = None, t_end: int | None = None, max_events: int = DEFAULT_CHUNK_EVENTS
+    ) -> Iterator[Events]:
+        i0, i1 = self.index_at(t_start, 0), self.index_at(t_end, self._n)
+        ds = [self._file[f"events/{k}"] for k in "xytp"]
+        w, h = self.sensor_size
+        for a in range(i0, i1, max_events):
+            b = min(a + max_events, i1)
+            try:
+                x, y, t, p = (d[a:b] for d in ds)
+            except OSError as exc:
+                raise InputError(self.path, f"cannot read events {a}..{b} ({_reason(exc)})") from None
+            yield Events(x, y, t, p, w, h)
+
+    def _groundtruth(self) -> GroundTruth:
+        f = self._file
+        gt = GroundTruth()
+        if "groundtruth/poses" in f:
+            gt.poses = f["groundtruth/poses"][()]
+        if "groundtruth/depth" in f and "groundtruth/depth_t" in f:
+            gt.depth_t = f["groundtruth/depth_t"][()]
+            depth = f["groundtruth/depth"]
+            gt.load_depth = lambda i: depth[i]
+        return gt
+
+    def close(self) -> None:
+        if self._file.id.valid:
+            self._file.close()
+
+
+class ProjectH5Writer:
+    """Streams events (and ground truth) into a project HDF5 file, atomically.
+
+    Use as a context manager: the file appears at ``path`` only when the writer closes. On
+    Ctrl-C the events written so far are finalized into a valid file; on any other error the
+    temporary file is removed.
+    """
+
+    def __init__(self, path: str | Path, camera: Camera, compression: str | None = None):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.camera = camera
+        self._tmp = temp_sibling(self.path)
+        self._file = h5py.File(self._tmp, "w")
+        self._file.attrs["format"] = FORMAT
+        g = self._file.create_group("events")
+        for name, dtype in _EVENT_FIELDS.items():
+            g.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(_H5_CHUNK,),
+                             compression=compression)
+        cal = self._file.create_group("calibration")
+        cal.attrs["model"] = camera.model
+        cal["K"] = camera.K
+        cal["dist"] = camera.dist
+        cal["resolution"] = np.array([camera.width, camera.height], dtype=np.int64)
+        self._n = 0
+        self._last_t: int | None = None
+        self._t_offset: int | None = None
+        self._ms: list[np.ndarray] = []
+        self._next_ms = 0
+        self._depth_n = 0
+
+    def append(self, events: Events) -> None:
+        """Add a time-ordered chunk that continues the previous ones."""
+        if events.sensor_size != self.camera_size:
+            raise InputError(self.path, f"events from a {events.width}x{events.height} sensor, file is "
+                             f"{self.camera.width}x{self.camera.height}")
+        n = len(events)
+        if n == 0:
+            return
+        if self._last_t is not None and int(events.t[0]) < self._last_t:
+            raise InputError(self.path, f"chunk starts at t={int(events.t[0])} us before the previous "
+                             f"chunk's end t={self._last_t} us")
+        if self._t_offset is None:
+            self._t_offset = (int(events.t[0]) // 1000) * 1000
+        g = self._file["events"]
+        for name in "xytp":
+            d = g[name]
+            d.resize((self._n + n,))
+            d[self._n :] = getattr(events, name)
+        last_ms = (int(events.t[-1]) - self._t_offset) // 1000
+        if last_ms >= self._next_ms:
+            bounds = self._t_offset + 1000 * np.arange(self._next_ms, last_ms + 1, dtype=np.int64)
+            self._ms.append(self._n + np.searchsorted(events.t, bounds, side="left").astype(np.uint64))
+            self._next_ms = last_ms + 1
+        self._n += n
+        self._last_t = int(events.t[-1])
+
+    @property
+    def camera_size(self) -> tuple[int, int]:
+        return self.camera.width, self.camera.height
+
+    def set_poses(self, poses: np.ndarray) -> None:
+        """Ground-truth trajectory as ``(N, 8)`` TUM rows (seconds)."""
+        poses = np.asarray(poses, dtype=np.float64)
+        if poses.ndim != 2 or poses.shape[1] != 8:
+            raise ValueError(f"poses must be (N, 8) TUM rows, got {poses.shape}")
+        self._file.require_group("groundtruth")["poses"] = poses
+
+    def add_depth(self, t_s: float, depth: np.ndarray) -> None:
+        """Append one ground-truth depth map ``(H, W)`` (metres) at time ``t_s`` seconds."""
+        g = self._file.require_group("groundtruth")
+        h, w = depth.shape
+        if "depth" not in g:
+            g.create_dataset("depth", shape=(0, h, w), maxshape=(None, h, w), dtype=np.float32,
+                             chunks=(1, h, w), compression="gzip", compression_opts=1, shuffle=True)
+            g.create_dataset("depth_t", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(4096,))
+        g["depth"].resize((self._depth_n + 1, h, w))
+        g["depth"][self._depth_n] = depth
+        g["depth_t"].resize((self._depth_n + 1,))
+        g["depth_t"][self._depth_n] = t_s
+        self._depth_n += 1
+
+    def close(self) -> Path:
+        """Finish the index, close and move the file into place."""
+        ms = np.concatenate(self._ms + [np.array([self._n], dtype=np.uint64)])
+        d = self._file.create_dataset("ms_to_idx", data=ms.astype(np.uint64))
+        d.attrs["t_offset_us"] = self._t_offset or 0
+        self._file.close()
+        commit(self._tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the partial file."""
+        if self._file.id.valid:
+            self._file.close()
+        self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> "ProjectH5Writer":
+        return self
+
+    def __exit__(self, exc_type: type | None, exc: BaseException | None, tb: object) -> None:
+        if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
+            self.close()
+        else:
+            self.abort()
+
+
+def write_project_h5(
+    path: str | Path,
+    events: Events,
+    camera: Camera,
+    poses: np.ndarray | None = None,
+    depth: np.ndarray | None = None,
+    depth_t: np.ndarray | None = None,
+) -> Path:
+    """Write a whole recording held in memory (tests, small simulations)."""
+    with ProjectH5Writer(path, camera) as w:
+        w.append(events)
+        if poses is not None:
+            w.set_poses(poses)
+        if depth is not None:
+            for t_s, d in zip(depth_t, depth):
+                w.add_depth(float(t_s), d)
+    return Path(path)
+
+
+def _reason(exc: BaseException) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
