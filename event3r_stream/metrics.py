@@ -1,0 +1,139 @@
+"""Evaluation metrics as the paper reports them.
+
+- Depth: AbsRel and delta<1.25 after per-frame median scaling (the DUSt3R / CUT3R monocular
+  depth protocol).
+- Camera poses: ATE and RPE through evo on TUM rows, after Sim(3) alignment (monocular scale).
+- Two-view relative pose: rotation error and translation-direction error in degrees.
+- 3D reconstruction: Accuracy, Completion and Normal Consistency between point clouds.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+DELTA_THRESHOLD = 1.25
+
+
+def depth_metrics(
+    pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None, median_scale: bool = True
+) -> dict[str, float]:
+    """AbsRel and delta<1.25 of one depth map; ``valid`` defaults to finite, positive ``gt``.
+
+    With ``median_scale`` the prediction is first multiplied by ``median(gt) / median(pred)``.
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    ok = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool)
+    if not ok.any():
+        return {"abs_rel": float("nan"), "delta1": float("nan"), "scale": float("nan"), "pixels": 0}
+    p, g = pred[ok], gt[ok]
+    scale = float(np.median(g) / np.median(p)) if median_scale else 1.0
+    p = p * scale
+    ratio = np.maximum(p / g, g / p)
+    return {
+        "abs_rel": float(np.mean(np.abs(p - g) / g)),
+        "delta1": float(np.mean(ratio < DELTA_THRESHOLD)),
+        "scale": scale,
+        "pixels": int(ok.sum()),
+    }
+
+
+def constant_depth_metrics(gt: np.ndarray, valid: np.ndarray | None = None) -> dict[str, float]:
+    """The baseline every model is judged against: a constant prediction (median-scaled)."""
+    return depth_metrics(np.ones_like(np.asarray(gt, dtype=np.float64)), gt, valid)
+
+
+def mean_metrics(rows: list[dict[str, float]]) -> dict[str, float]:
+    """Average each metric over frames (frames without valid pixels are left out)."""
+    rows = [r for r in rows if r.get("pixels", 1)]
+    if not rows:
+        return {}
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "pixels"} | {"frames": len(rows)}
+
+
+def _evo_trajectory(rows: np.ndarray):
+    from evo.core.trajectory import PoseTrajectory3D
+
+    rows = np.asarray(rows, dtype=np.float64)
+    return PoseTrajectory3D(
+        positions_xyz=rows[:, 1:4], orientations_quat_wxyz=rows[:, [7, 4, 5, 6]], timestamps=rows[:, 0]
+    )
+
+
+def trajectory_metrics(
+    ref_rows: np.ndarray, est_rows: np.ndarray, max_diff: float = 0.01, correct_scale: bool = True
+) -> dict[str, float]:
+    """ATE (translation RMSE) and RPE (consecutive frames) of TUM rows, evo-aligned in Sim(3).
+
+    ``max_diff`` is the largest timestamp difference (seconds) for associating poses.
+    """
+    from evo.core import metrics, sync
+
+    ref, est = sync.associate_trajectories(
+        _evo_trajectory(ref_rows), _evo_trajectory(est_rows), max_diff=max_diff
+    )
+    aligned = copy.deepcopy(est)
+    _, _, scale = aligned.align(ref, correct_scale=correct_scale)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, aligned))
+    out = {
+        "ate_rmse": float(ape.get_statistic(metrics.StatisticsType.rmse)),
+        "ate_mean": float(ape.get_statistic(metrics.StatisticsType.mean)),
+        "scale": float(scale),
+        "matched": int(ref.num_poses),
+        "path_length": float(ref.path_length),
+    }
+    if ref.num_poses > 1:
+        for name, relation in (("rpe_trans_rmse", metrics.PoseRelation.translation_part),
+                               ("rpe_rot_deg_rmse", metrics.PoseRelation.rotation_angle_deg)):
+            rpe = metrics.RPE(relation, delta=1, delta_unit=metrics.Unit.frames)
+            rpe.process_data((ref, aligned))
+            out[name] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
+    return out
+
+
+def relative_pose_errors(T_pred: np.ndarray, T_gt: np.ndarray) -> dict[str, float]:
+    """Rotation error and translation-direction error (degrees) of a relative pose 4x4.
+
+    The translation direction is scale-free, as a two-view prediction's scale is arbitrary.
+    """
+    R = T_pred[:3, :3] @ T_gt[:3, :3].T
+    rot = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+    a, b = T_pred[:3, 3], T_gt[:3, 3]
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    trans = np.degrees(np.arccos(np.clip(a @ b / (na * nb), -1.0, 1.0))) if na > 0 and nb > 0 else float("nan")
+    return {"rot_deg": float(rot), "trans_dir_deg": float(trans)}
+
+
+def estimate_normals(points: np.ndarray, k: int = 10) -> np.ndarray:
+    """Unit normals by PCA over each point's ``k`` nearest neighbours (sign arbitrary)."""
+    k = min(k, len(points))
+    _, idx = cKDTree(points).query(points, k=k)
+    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    _, _, vt = np.linalg.svd(np.einsum("nki,nkj->nij", nb, nb))
+    return vt[:, -1, :]
+
+
+def reconstruction_metrics(pred: np.ndarray, gt: np.ndarray, k_normals: int = 10) -> dict[str, float]:
+    """Accuracy (mean pred->gt distance), Completion (mean gt->pred distance) and Normal
+    Consistency (mean |cos| between normals of nearest neighbours, both directions).
+
+    Both clouds must already be in one frame and scale (align the trajectory first).
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    d_acc, i_acc = cKDTree(gt).query(pred)
+    d_comp, i_comp = cKDTree(pred).query(gt)
+    n_pred, n_gt = estimate_normals(pred, k_normals), estimate_normals(gt, k_normals)
+    nc_acc = np.abs(np.sum(n_pred * n_gt[i_acc], axis=1))
+    nc_comp = np.abs(np.sum(n_gt * n_pred[i_comp], axis=1))
+    return {
+        "accuracy": float(d_acc.mean()),
+        "completion": float(d_comp.mean()),
+        "normal_consistency": float((nc_acc.mean() + nc_comp.mean()) / 2),
+    }

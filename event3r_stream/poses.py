@@ -1,0 +1,30 @@
+"""Pose conversions: camera-to-world 4x4 ``T_wc`` <-> TUM rows ``t tx ty tz qx qy qz qw``."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def tum_rows(t_s: np.ndarray, T_wc: np.ndarray) -> np.ndarray:
+    """``(N, 8)`` TUM rows from times ``(N,)`` in seconds and poses ``(N, 4, 4)``."""
+    T_wc = np.asarray(T_wc, dtype=np.float64).reshape(-1, 4, 4)
+    q = Rotation.from_matrix(T_wc[:, :3, :3]).as_quat()  # x y z w
+    return np.column_stack([np.asarray(t_s, dtype=np.float64).reshape(-1), T_wc[:, :3, 3], q])
+
+
+def matrices(rows: np.ndarray) -> np.ndarray:
+    """``(N, 4, 4)`` camera-to-world poses from ``(N, 8)`` TUM rows."""
+    rows = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
+    T = np.tile(np.eye(4), (len(rows), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
+    T[:, :3, 3] = rows[:, 1:4]
+    return T
+
+
+def format_tum(rows: np.ndarray) -> str:
+    """TUM text: one ``t tx ty tz qx qy qz qw`` line per row (microsecond-exact times)."""
+    return "".join(
+        f"{r[0]:.6f} {r[1]:.9g} {r[2]:.9g} {r[3]:.9g} {r[4]:.9g} {r[5]:.9g} {r[6]:.9g} {r[7]:.9g}\n"
+        for r in np.asarray(rows).reshape(-1, 8)
+    )

@@ -1,0 +1,88 @@
+"""Evaluation metrics against hand-computed values."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from event3r_stream import metrics
+
+
+def test_depth_metrics_hand_computed_without_scaling():
+    gt = np.array([1.0, 2.0, 3.0, 4.0])
+    pred = np.array([1.0, 2.0, 3.0, 8.0])
+    m = metrics.depth_metrics(pred, gt, median_scale=False)
+    assert m["abs_rel"] == pytest.approx(0.25)  # (0 + 0 + 0 + 4/4) / 4
+    assert m["delta1"] == pytest.approx(0.75)  # ratio 2 fails 1.25
+
+
+def test_depth_metrics_median_scaling_removes_global_scale_and_masks_invalid():
+    gt = np.array([[2.0, 4.0], [8.0, 0.0]])
+    pred = np.array([[1.0, 2.0], [4.0, 5.0]])
+    m = metrics.depth_metrics(pred, gt)
+    assert m["scale"] == pytest.approx(2.0)
+    assert m["abs_rel"] == pytest.approx(0.0)
+    assert m["delta1"] == pytest.approx(1.0)
+    assert m["pixels"] == 3
+
+
+def test_constant_depth_baseline_is_worse_than_a_good_prediction():
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(1, 10, (20, 20))
+    good = metrics.depth_metrics(gt * 3 * rng.normal(1, 0.02, gt.shape), gt)
+    const = metrics.constant_depth_metrics(gt)
+    assert good["abs_rel"] < 0.05 < const["abs_rel"]
+
+
+def _tum(t, positions, quats_xyzw):
+    return np.column_stack([t, positions, quats_xyzw])
+
+
+def test_ate_is_zero_for_a_similarity_transformed_trajectory():
+    t = np.linspace(0, 2, 40)
+    pos = np.column_stack([np.cos(t), np.sin(t), 0.1 * t])
+    q = Rotation.from_euler("z", t[:, None]).as_quat()
+    ref = _tum(t, pos, q)
+    S = Rotation.from_euler("xyz", [0.3, -0.2, 1.0])
+    est_pos = 0.5 * S.apply(pos) + [1.0, 2.0, 3.0]
+    est_q = (S * Rotation.from_quat(q)).as_quat()
+    m = metrics.trajectory_metrics(ref, _tum(t, est_pos, est_q))
+    assert m["ate_rmse"] == pytest.approx(0.0, abs=1e-9)
+    assert m["scale"] == pytest.approx(2.0)
+    assert m["matched"] == 40
+    assert m["rpe_rot_deg_rmse"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_ate_equals_a_known_residual_that_alignment_cannot_remove():
+    # Cube corners, each pushed along x by d * (sign product): the push has zero mean and no
+    # rotational or scale moment, so the best rigid alignment is the identity and ATE = d.
+    corners = np.array([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)], dtype=float)
+    d = 0.05
+    est = corners + d * np.prod(corners, axis=1)[:, None] * [1, 0, 0]
+    t = np.arange(8, dtype=float)
+    q = np.tile([0, 0, 0, 1.0], (8, 1))
+    m = metrics.trajectory_metrics(_tum(t, corners, q), _tum(t, est, q), correct_scale=False)
+    assert m["ate_rmse"] == pytest.approx(d, rel=1e-9)
+
+
+def test_relative_pose_errors():
+    T_gt = np.eye(4)
+    T_gt[:3, 3] = [1, 0, 0]
+    T_pred = np.eye(4)
+    T_pred[:3, :3] = Rotation.from_euler("z", 10, degrees=True).as_matrix()
+    T_pred[:3, 3] = [0, 5, 0]
+    e = metrics.relative_pose_errors(T_pred, T_gt)
+    assert e["rot_deg"] == pytest.approx(10.0)
+    assert e["trans_dir_deg"] == pytest.approx(90.0)
+
+
+def test_reconstruction_metrics_of_offset_planes():
+    g = np.linspace(0, 1, 30)
+    xx, yy = np.meshgrid(g, g)
+    gt = np.column_stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)])
+    pred = gt + [0, 0, 0.1]
+    m = metrics.reconstruction_metrics(pred, gt)
+    assert m["accuracy"] == pytest.approx(0.1)
+    assert m["completion"] == pytest.approx(0.1)
+    assert m["normal_consistency"] == pytest.approx(1.0)
+    half = pred[pred[:, 0] < 0.5]
+    assert metrics.reconstruction_metrics(half, gt)["completion"] > 0.2
