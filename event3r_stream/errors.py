@@ -18,3 +18,8 @@ class InputError(Exception):
         self.problem = problem
         parts = [self.source] + ([where] if where else []) + [problem]
         super().__init__(": ".join(parts))
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (libraries' messages can be long), for InputError."""
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__

@@ -6,6 +6,7 @@ the simulator, the transport) takes it. ``t`` is in microseconds, sorted; ``p`` 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
@@ -42,12 +43,14 @@ class Events:
         source: str = "events",
         sort: bool = False,
         offset: int = 0,
+        check_order: bool = True,
     ) -> "Events":
         """Convert and validate raw arrays (any numeric dtype; polarity 0/1, bool or -1/+1).
 
         ``source`` names the input in error messages and ``offset`` is the index of the first
         event within it. Unsorted timestamps are an error unless ``sort`` is set (then they are
-        sorted stably and a warning is issued).
+        sorted stably and a warning is issued); ``check_order=False`` leaves them as they are
+        (for a caller that sorts the whole recording afterwards).
         """
         arrays = [np.asarray(a) for a in (x, y, t, p)]
         n = len(arrays[0])
@@ -63,9 +66,8 @@ class Events:
                     raise InputError(source, f"{name} is not finite (NaN or inf)", _at(bad, offset))
         ax, ay, at, ap = arrays
         for name, a, limit in (("x", ax, width), ("y", ay, height)):
-            bad = (a < 0) | (a >= limit)
-            if bad.any():
-                i = int(np.argmax(bad))
+            if n and ((a.dtype.kind != "u" and a.min() < 0) or a.max() >= limit):
+                i = int(np.argmax((a < 0) | (a >= limit)))
                 raise InputError(
                     source, f"{name}={a[i]} outside the {width}x{height} sensor", f"event {i + offset}"
                 )
@@ -73,8 +75,8 @@ class Events:
         t_out = at.astype(T_DTYPE, copy=False)
         x_out = ax.astype(X_DTYPE, copy=False)
         y_out = ay.astype(X_DTYPE, copy=False)
-        if n > 1:
-            back = np.diff(t_out) < 0
+        if n > 1 and (check_order or sort):
+            back = t_out[1:] < t_out[:-1]
             if back.any():
                 if not sort:
                     i = int(np.argmax(back)) + 1
@@ -84,11 +86,8 @@ class Events:
                         "pass sort=True (CLI: --sort) to sort them",
                         f"event {i + offset}",
                     )
-                import warnings
-
                 warnings.warn(f"{source}: timestamps were not sorted; sorted them", stacklevel=2)
-                order = np.argsort(t_out, kind="stable")
-                x_out, y_out, t_out, p_out = x_out[order], y_out[order], t_out[order], p_out[order]
+                return cls(x_out, y_out, t_out, p_out, int(width), int(height)).sorted()
         return cls(x_out, y_out, t_out, p_out, int(width), int(height))
 
     @classmethod
@@ -122,6 +121,16 @@ class Events:
         i1 = len(self) if t_end is None else int(np.searchsorted(self.t, t_end, side="left"))
         return self[i0:i1]
 
+    def sorted(self) -> "Events":
+        """The same events in stable time order."""
+        order = np.argsort(self.t, kind="stable")
+        return self[order]
+
+    @property
+    def duration_us(self) -> int:
+        """Last minus first timestamp (0 for fewer than two events)."""
+        return int(self.t[-1] - self.t[0]) if len(self) > 1 else 0
+
     def __getitem__(self, index: slice | np.ndarray) -> "Events":
         return Events(self.x[index], self.y[index], self.t[index], self.p[index], self.width, self.height)
 
@@ -134,6 +143,13 @@ def _polarity(p: np.ndarray, source: str, offset: int) -> np.ndarray:
     """Map bool, {0,1} or {-1,+1} polarity to int8 -1/+1; anything else is an error."""
     if p.dtype == np.bool_:
         return np.where(p, 1, -1).astype(P_DTYPE)
+    if len(p) == 0:
+        return p.astype(P_DTYPE)
+    lo, hi = p.min(), p.max()
+    if p.dtype == P_DTYPE and lo >= -1 and hi <= 1 and np.count_nonzero(p) == len(p):
+        return p  # already -1/+1 (the common case: a reader's own int8 output)
+    if lo >= 0 and hi <= 1 and p.dtype.kind in "iu":
+        return p.astype(P_DTYPE) * P_DTYPE(2) - P_DTYPE(1)
     bad = (p != 0) & (p != 1) & (p != -1)
     if bad.any():
         i = int(np.argmax(bad))

@@ -9,7 +9,6 @@ Layout (ARCHITECTURE.md, documented in docs/formats.md): ``events/{x,y,t,p}``, `
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterator
 
 import h5py
 import numpy as np
@@ -18,7 +17,8 @@ from ..camera import Camera
 from ..errors import InputError
 from ..events import P_DTYPE, T_DTYPE, X_DTYPE, Events
 from .files import commit, temp_sibling
-from .recording import DEFAULT_CHUNK_EVENTS, GroundTruth, Recording, register_format
+from .h5_events import H5ColumnsRecording, is_h5_with, open_h5, read_h5, require
+from .recording import GroundTruth, register_format
 
 FORMAT = "event3r-stream/1"
 _EVENT_FIELDS = {"x": X_DTYPE, "y": X_DTYPE, "t": T_DTYPE, "p": P_DTYPE}
@@ -26,7 +26,7 @@ _H5_CHUNK = 1 << 18
 
 
 @register_format
-class ProjectH5Recording(Recording):
+class ProjectH5Recording(H5ColumnsRecording):
     """Reader of the project format: seeks through ``ms_to_idx``, reads contiguous slices."""
 
     format = "project-h5"
@@ -34,38 +34,33 @@ class ProjectH5Recording(Recording):
 
     def __init__(self, path: str | Path):
         super().__init__(path)
+        self._file = open_h5(self.path)
         try:
-            self._file = h5py.File(self.path, "r")
-        except OSError as exc:
-            raise InputError(self.path, f"cannot open as HDF5 ({_reason(exc)})") from None
+            self._open()
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self) -> None:
         f = self._file
-        try:
-            if f.attrs.get("format") != FORMAT:
-                raise InputError(self.path, f"root attribute format is {f.attrs.get('format')!r}, expected {FORMAT!r}")
-            for name in ("events/x", "events/y", "events/t", "events/p", "ms_to_idx", "calibration/K",
-                         "calibration/resolution"):
-                if name not in f:
-                    raise InputError(self.path, "missing dataset", f"/{name}")
-            self._n = len(f["events/t"])
-            if any(len(f[f"events/{k}"]) != self._n for k in "xyp"):
-                raise InputError(self.path, "events/x, y, t, p have different lengths", "/events")
-            self._ms = f["ms_to_idx"][()]
-            self._t_offset = int(f["ms_to_idx"].attrs.get("t_offset_us", 0))
+        if f.attrs.get("format") != FORMAT:
+            raise InputError(self.path, f"root attribute format is {f.attrs.get('format')!r}, expected {FORMAT!r}")
+        require(f, self.path, "events/x", "events/y", "events/t", "events/p", "ms_to_idx", "calibration/K",
+                "calibration/resolution")
+        self._open_columns("events", "ms_to_idx", ms_base=int(f["ms_to_idx"].attrs.get("t_offset_us", 0)))
+
+        def calibration() -> Camera:
             w, h = (int(v) for v in f["calibration/resolution"][()])
             dist = f["calibration/dist"][()] if "calibration/dist" in f else np.zeros(5)
             model = f["calibration"].attrs.get("model", "radtan")
-            self.camera = Camera(f["calibration/K"][()], w, h, dist, str(model))
-            self.groundtruth = self._groundtruth()
-        except InputError:
-            f.close()
-            raise
-        except (OSError, KeyError, ValueError) as exc:
-            f.close()
-            raise InputError(self.path, f"damaged file ({_reason(exc)})") from None
+            return Camera(f["calibration/K"][()], w, h, dist, str(model))
+
+        self.camera = read_h5(self.path, "/calibration", calibration)
+        self.groundtruth = read_h5(self.path, "/groundtruth", self._groundtruth)
 
     @classmethod
     def sniff(cls, path: Path) -> bool:
-        if not path.is_file() or not h5py.is_hdf5(path):
+        if not is_h5_with(path):
             return False
         try:
             with h5py.File(path, "r") as f:
@@ -77,55 +72,23 @@ class ProjectH5Recording(Recording):
     def sensor_size(self) -> tuple[int, int]:
         return self.camera.width, self.camera.height
 
-    def event_count(self) -> int:
-        return self._n
-
-    def time_range(self) -> tuple[int, int]:
-        if self._n == 0:
-            raise InputError(self.path, "the file holds no events")
-        t = self._file["events/t"]
-        return int(t[0]), int(t[self._n - 1])
-
-    def index_at(self, t_us: int | None, default: int) -> int:
-        """Index of the first event with ``t >= t_us``."""
-        if t_us is None:
-            return default
-        ms = (int(t_us) - self._t_offset) // 1000
-        if ms < 0:
-            return 0
-        if ms >= len(self._ms) - 1:
-            return self._n
-        lo, hi = int(self._ms[ms]), int(self._ms[ms + 1])
-        return lo + int(np.searchsorted(self._file["events/t"][lo:hi], t_us, side="left"))
-
-    def chunks(
-        self, t_start: int | None = None, t_end: int | None = None, max_events: int = DEFAULT_CHUNK_EVENTS
-    ) -> Iterator[Events]:
-        i0, i1 = self.index_at(t_start, 0), self.index_at(t_end, self._n)
-        ds = [self._file[f"events/{k}"] for k in "xytp"]
-        w, h = self.sensor_size
-        for a in range(i0, i1, max_events):
-            b = min(a + max_events, i1)
-            try:
-                x, y, t, p = (d[a:b] for d in ds)
-            except OSError as exc:
-                raise InputError(self.path, f"cannot read events {a}..{b} ({_reason(exc)})") from None
-            yield Events(x, y, t, p, w, h)
+    def _read(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        return read_h5(self.path, f"events {a}..{b}", lambda: [d[a:b] for d in self._cols])
 
     def _groundtruth(self) -> GroundTruth:
         f = self._file
         gt = GroundTruth()
         if "groundtruth/poses" in f:
-            gt.poses = f["groundtruth/poses"][()]
+            poses = f["groundtruth/poses"][()]
+            if poses.ndim != 2 or poses.shape[1] != 8:
+                raise InputError(self.path, f"poses have shape {poses.shape}, expected (N, 8) TUM rows",
+                                 "/groundtruth/poses")
+            gt.poses = poses
         if "groundtruth/depth" in f and "groundtruth/depth_t" in f:
             gt.depth_t = f["groundtruth/depth_t"][()]
             depth = f["groundtruth/depth"]
-            gt.load_depth = lambda i: depth[i]
+            gt.load_depth = lambda i: read_h5(self.path, f"/groundtruth/depth[{i}]", lambda: depth[i])
         return gt
-
-    def close(self) -> None:
-        if self._file.id.valid:
-            self._file.close()
 
 
 class ProjectH5Writer:
@@ -252,7 +215,3 @@ def write_project_h5(
             for t_s, d in zip(depth_t, depth):
                 w.add_depth(float(t_s), d)
     return Path(path)
-
-
-def _reason(exc: BaseException) -> str:
-    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__

@@ -1,0 +1,94 @@
+"""MVSEC (``*_data.hdf5`` with a sibling ``*_gt.hdf5``).
+
+Events are ``davis/left/events`` ``(N, 4)`` float64 rows ``[x, y, t_seconds, p(+-1)]`` of the
+DAVIS346 (346x260). Ground truth, when ``*_gt.hdf5`` sits beside the data file:
+``davis/left/pose`` ``(N, 4, 4)`` camera-to-world with ``pose_ts``, and depth maps
+``depth_image_raw`` (on the raw sensor grid, preferred: events are raw too) or
+``depth_image_rect``, each with ``_ts``. MVSEC ships its calibration as separate YAML files,
+so ``camera`` is None here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .h5_events import is_h5_with, open_h5, read_h5, require
+from .recording import GroundTruth, IndexedRecording, register_format
+from .tum import matrices_to_tum
+
+EVENTS = "davis/left/events"
+SENSOR = (346, 260)
+
+
+@register_format
+class MvsecRecording(IndexedRecording):
+    """The left DAVIS of an MVSEC sequence."""
+
+    format = "mvsec"
+    suffixes = ("_data.hdf5",)
+
+    def __init__(self, path: str | Path):
+        super().__init__(path)
+        self._file = open_h5(self.path)
+        try:
+            require(self._file, self.path, EVENTS)
+            self._ev = self._file[EVENTS]
+            if self._ev.ndim != 2 or self._ev.shape[1] != 4:
+                raise InputError(self.path, f"shape {self._ev.shape}, expected (N, 4)", f"/{EVENTS}")
+            self._n = len(self._ev)
+            gt_path = gt_sibling(self.path)
+            if gt_path.is_file():
+                self._gt_file = open_h5(gt_path)
+                self.groundtruth = read_h5(gt_path, "/davis/left", lambda: self._groundtruth(gt_path))
+        except BaseException:
+            self.close()
+            raise
+
+    @classmethod
+    def sniff(cls, path: Path) -> bool:
+        return is_h5_with(path, EVENTS)
+
+    @property
+    def sensor_size(self) -> tuple[int, int]:
+        return SENSOR
+
+    def _read(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        rows = read_h5(self.path, f"events {a}..{b}", lambda: self._ev[a:b])
+        t = rows[:, 2]
+        if not np.all(np.isfinite(t)):
+            return rows[:, 0], rows[:, 1], t, rows[:, 3]  # validation names the NaN
+        return rows[:, 0], rows[:, 1], np.rint(t * 1e6).astype(np.int64), rows[:, 3]
+
+    def _t_at(self, i: int) -> int:
+        return int(round(float(read_h5(self.path, f"/{EVENTS}[{i}]", lambda: self._ev[i, 2])) * 1e6))
+
+    def _groundtruth(self, gt_path: Path) -> GroundTruth:
+        g = self._gt_file["davis/left"] if "davis/left" in self._gt_file else None
+        gt = GroundTruth()
+        if g is None:
+            return gt
+        if "pose" in g and "pose_ts" in g:
+            gt.poses = matrices_to_tum(g["pose_ts"][()], g["pose"][()])
+        for name in ("depth_image_raw", "depth_image_rect"):
+            if name in g and f"{name}_ts" in g:
+                depth = g[name]
+                gt.depth_t = g[f"{name}_ts"][()].astype(np.float64)
+                gt.load_depth = lambda i, d=depth, n=name: read_h5(
+                    gt_path, f"/davis/left/{n}[{i}]", lambda: d[i].astype(np.float32))
+                break
+        return gt
+
+    def close(self) -> None:
+        for f in (getattr(self, "_file", None), getattr(self, "_gt_file", None)):
+            if f is not None and f.id.valid:
+                f.close()
+
+
+def gt_sibling(path: Path) -> Path:
+    """``outdoor_day1_data.hdf5`` -> ``outdoor_day1_gt.hdf5``."""
+    name = path.name
+    stem = name[: -len("_data.hdf5")] if name.endswith("_data.hdf5") else path.stem
+    return path.with_name(f"{stem}_gt.hdf5")

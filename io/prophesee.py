@@ -1,0 +1,223 @@
+"""Prophesee RAW files, EVT 2.0 and EVT 3.0, decoded in numpy blocks (bounded memory).
+
+The decode follows Prophesee's format specification: EVT3 timestamps are ``TIME_HIGH << 12 |
+TIME_LOW`` (a decreasing ``TIME_HIGH`` is a 24-bit wrap), EVT2 timestamps ``TIME_HIGH << 6 |
+t_low``. Events before the first ``TIME_HIGH`` have no time base and are dropped. A
+``TIME_LOW`` that steps back slightly (sensor readout order) is taken as written; unlike
+expelliarmus, which counts every such step as a 4096 us wrap and so stretches time
+(expelliarmus issue 19), and faery, which holds the largest ``TIME_LOW`` seen.
+
+The sensor size comes from the header (``% geometry WxH`` or ``% format EVT3;width=..;height=..``)
+or, for older headers, from the sensor generation named in ``% plugin_name``.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from pathlib import Path
+from typing import BinaryIO, Iterator
+
+import numpy as np
+
+from ..errors import InputError
+from .recording import StreamedRecording, register_format
+
+BLOCK_BYTES = 1 << 23
+FALLBACK_SIZE = (1280, 720)
+_BITS12 = np.arange(12, dtype=np.uint16)
+_GENERATIONS = (  # plugin or sensor name fragment -> sensor size
+    (("gen31", "gen3", "sensor_generation 3"), (640, 480)),
+    (("imx8", "genx320"), (320, 320)),
+    (("gen41", "gen4", "imx636", "evk4", "sensor_generation 4"), (1280, 720)),
+)
+
+
+def read_header(fh: BinaryIO, path: Path) -> tuple[dict[str, str], int]:
+    """The ``% key value`` header lines and the byte offset where the data starts."""
+    header: dict[str, str] = {}
+    offset = 0
+    while True:
+        fh.seek(offset)
+        first = fh.read(1)
+        if first != b"%":
+            break
+        line = fh.readline()
+        offset += 1 + len(line)
+        text = line.decode("ascii", errors="replace").strip()
+        if text == "end":
+            break
+        key, _, value = text.partition(" ")
+        header[key] = value.strip()
+    fh.seek(offset)
+    return header, offset
+
+
+def evt_version(header: dict[str, str]) -> str | None:
+    """``"evt2"``, ``"evt3"``, another label, or None when the header names none."""
+    fmt = header.get("format", "").split(";")[0].strip().upper()
+    if fmt:
+        return {"EVT2": "evt2", "EVT3": "evt3"}.get(fmt, fmt.lower())
+    version = header.get("evt")
+    if version:
+        return {"2.0": "evt2", "3.0": "evt3"}.get(version, f"evt {version}")
+    return None
+
+
+def sensor_size(header: dict[str, str], path: Path) -> tuple[int, int]:
+    """The sensor size the header states or implies."""
+    geometry = re.match(r"(\d+)\s*x\s*(\d+)", header.get("geometry", ""))
+    if geometry:
+        return int(geometry.group(1)), int(geometry.group(2))
+    fields = dict(kv.split("=", 1) for kv in header.get("format", "").split(";")[1:] if "=" in kv)
+    if "width" in fields and "height" in fields:
+        return int(fields["width"]), int(fields["height"])
+    names = " ".join(f"{k} {v}" for k, v in header.items()).lower()
+    for fragments, size in _GENERATIONS:
+        if any(f in names for f in fragments):
+            return size
+    warnings.warn(f"{path}: header states no sensor size; assuming {FALLBACK_SIZE[0]}x{FALLBACK_SIZE[1]}",
+                  stacklevel=3)
+    return FALLBACK_SIZE
+
+
+@register_format
+class PropheseeRawRecording(StreamedRecording):
+    """A Prophesee ``.raw`` file in EVT 2.0 or EVT 3.0."""
+
+    format = "prophesee-raw"
+    suffixes = (".raw",)
+
+    def __init__(self, path: str | Path):
+        super().__init__(path)
+        if not self.path.is_file():
+            raise InputError(self.path, "not a file")
+        with open(self.path, "rb") as fh:
+            self.header, self._data_offset = read_header(fh, self.path)
+        self.version = evt_version(self.header)
+        if self.version not in ("evt2", "evt3"):
+            raise InputError(self.path, f"unsupported or missing event format in the header ({self.version!r}); "
+                             "EVT 2.0 and EVT 3.0 are supported")
+        self._size = sensor_size(self.header, self.path)
+        if self.path.stat().st_size <= self._data_offset:
+            raise InputError(self.path, "the file holds a header but no events")
+
+    @classmethod
+    def sniff(cls, path: Path) -> bool:
+        if not path.is_file():
+            return False
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+        return head.startswith(b"% ") and (b"% evt " in head or b"% format EVT" in head)
+
+    @property
+    def sensor_size(self) -> tuple[int, int]:
+        return self._size
+
+    def _blocks(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+        decoder = Evt3Decoder() if self.version == "evt3" else Evt2Decoder()
+        word = decoder.word_bytes
+        with open(self.path, "rb") as fh:
+            fh.seek(self._data_offset)
+            rest = b""
+            while True:
+                data = fh.read(BLOCK_BYTES)
+                if not data:
+                    break
+                data = rest + data
+                cut = len(data) - len(data) % word
+                rest = data[cut:]
+                yield decoder.decode(np.frombuffer(data[:cut], dtype=decoder.dtype))
+
+
+def _ffill(mask: np.ndarray, values: np.ndarray, initial: int) -> np.ndarray:
+    """For each word, the latest of ``values`` (one per set ``mask`` position) so far, or ``initial``."""
+    table = np.empty(len(values) + 1, dtype=np.int64)
+    table[0] = initial
+    table[1:] = values
+    return table[np.cumsum(mask)]
+
+
+class Evt3Decoder:
+    """EVT 3.0: 16-bit words; state (time base, row, vector base) carries across blocks."""
+
+    word_bytes = 2
+    dtype = np.dtype("<u2")
+
+    def __init__(self) -> None:
+        self.time_high = -1  # with wraps, in units of 4096 us; -1 until the first TIME_HIGH
+        self.time_high_raw = 0
+        self.time_low = 0
+        self.y = 0
+        self.base_x = 0
+        self.pol = 0
+
+    def decode(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        kind = w >> 12
+        d = (w & 0xFFF).astype(np.int64)
+        # time base
+        is_th = kind == 0x8
+        th_raw = d[is_th]
+        wraps = np.cumsum(np.diff(th_raw, prepend=self.time_high_raw) < 0)
+        base = self.time_high - self.time_high_raw if self.time_high >= 0 else 0
+        th_full = th_raw + base + 4096 * wraps
+        if len(th_raw):
+            self.time_high_raw = int(th_raw[-1])
+        th = _ffill(is_th, th_full, self.time_high)
+        is_tl = kind == 0x6
+        tl = _ffill(is_tl, d[is_tl], self.time_low)
+        # row, vector base and polarity
+        is_y = kind == 0x0
+        y = _ffill(is_y, d[is_y] & 0x7FF, self.y)
+        is_base = kind == 0x3
+        step = np.where(kind == 0x4, 12, np.where(kind == 0x5, 8, 0))
+        before = np.cumsum(step) - step  # vector bits consumed before each word
+        anchor = _ffill(is_base, (d[is_base] & 0x7FF) - before[is_base], self.base_x)
+        pol = _ffill(is_base, d[is_base] >> 11, self.pol)
+        # events: single (0x2) and vectors (0x4: 12 pixels, 0x5: 8 pixels)
+        ev = (kind == 0x2) | (kind == 0x4) | (kind == 0x5)
+        ev &= th >= 0
+        k = kind[ev]
+        single = k == 0x2
+        dv = d[ev]
+        mask = np.where(single, 1, np.where(k == 0x5, dv & 0xFF, dv))
+        bx = np.where(single, dv & 0x7FF, anchor[ev] + before[ev])
+        bp = np.where(single, dv >> 11, pol[ev])
+        rows, bits = np.nonzero((mask[:, None].astype(np.uint16) >> _BITS12) & 1)
+        t = (th[ev] << 12) | tl[ev]
+        # carry the state
+        if len(w):
+            self.time_high = int(th[-1])
+            self.time_low = int(tl[-1])
+            self.y = int(y[-1])
+            self.base_x = int(anchor[-1] + before[-1] + step[-1])
+            self.pol = int(pol[-1])
+        return (bx[rows] + bits, y[ev][rows], t[rows], bp[rows])
+
+
+class Evt2Decoder:
+    """EVT 2.0: 32-bit words ``CD_OFF/CD_ON [27:22] t low, [21:11] x, [10:0] y``, ``TIME_HIGH``."""
+
+    word_bytes = 4
+    dtype = np.dtype("<u4")
+
+    def __init__(self) -> None:
+        self.time_high = -1
+        self.time_high_raw = 0
+
+    def decode(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        kind = w >> 28
+        is_th = kind == 0x8
+        th_raw = (w[is_th] & 0x0FFFFFFF).astype(np.int64)
+        wraps = np.cumsum(np.diff(th_raw, prepend=self.time_high_raw) < 0)
+        base = self.time_high - self.time_high_raw if self.time_high >= 0 else 0
+        th_full = th_raw + base + (1 << 28) * wraps
+        if len(th_raw):
+            self.time_high_raw = int(th_raw[-1])
+        th = _ffill(is_th, th_full, self.time_high)
+        if len(w):
+            self.time_high = int(th[-1])
+        ev = ((kind == 0x0) | (kind == 0x1)) & (th >= 0)
+        e = w[ev]
+        t = (th[ev] << 6) | ((e >> 22) & 0x3F).astype(np.int64)
+        return (e >> 11) & 0x7FF, e & 0x7FF, t, (e >> 28).astype(np.int8)

@@ -1,0 +1,76 @@
+"""TUM-VIE event files (``*-events_left.h5`` / ``*-events_right.h5``) with the mocap text.
+
+``events/{x,y,t,p}`` at 1280x720, t in microseconds, optional ``ms_to_idx``. Ground truth:
+``mocap_data.txt`` beside the file (``t_us tx ty tz qx qy qz qw``: poses of the mocap rigid
+body as recorded; TUM-VIE's body-to-camera extrinsics are not applied). Calibration: Basalt's
+``camera-calibration*.json`` beside the file, event cameras at indices 2 (left) and 3 (right),
+Kannala-Brandt (``kb4``) -> the equidistant model.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..camera import Camera
+from ..errors import InputError
+from .h5_events import H5ColumnsRecording, is_h5_with, open_h5
+from .project_h5 import FORMAT as PROJECT_FORMAT
+from .recording import GroundTruth, register_format
+from .tum import read_tum
+
+SENSOR = (1280, 720)
+
+
+@register_format
+class TumVieRecording(H5ColumnsRecording):
+    """One TUM-VIE event camera."""
+
+    format = "tum-vie"
+    suffixes = ("events_left.h5", "events_right.h5")
+
+    def __init__(self, path: str | Path):
+        super().__init__(path)
+        self._file = open_h5(self.path)
+        try:
+            self._open_columns("events", "ms_to_idx")
+            self.camera = load_calibration(self.path)
+            mocap = self.path.with_name("mocap_data.txt")
+            if mocap.is_file():
+                self.groundtruth = GroundTruth(poses=read_tum(mocap, t_scale=1e-6))
+        except BaseException:
+            self.close()
+            raise
+
+    @classmethod
+    def sniff(cls, path: Path) -> bool:
+        if not is_h5_with(path, "events/x", "events/y", "events/t", "events/p"):
+            return False
+        with h5py.File(path, "r") as f:
+            return "t_offset" not in f and f.attrs.get("format") != PROJECT_FORMAT
+
+    @property
+    def sensor_size(self) -> tuple[int, int]:
+        return (self.camera.width, self.camera.height) if self.camera is not None else SENSOR
+
+
+def load_calibration(events_path: Path) -> Camera | None:
+    """The event camera from a Basalt ``camera-calibration*.json`` beside ``events_path``."""
+    found = sorted(events_path.parent.glob("camera-calibration*.json"))
+    if not found:
+        return None
+    index = 3 if "right" in events_path.name else 2
+    try:
+        value = json.loads(found[0].read_text())["value0"]
+        cam = value["intrinsics"][index]
+        k = cam["intrinsics"]
+        w, h = (int(v) for v in value["resolution"][index])
+        K = np.array([[k["fx"], 0, k["cx"]], [0, k["fy"], k["cy"]], [0, 0, 1.0]], dtype=np.float64)
+        if cam.get("camera_type") == "kb4":
+            return Camera(K, w, h, np.array([k["k1"], k["k2"], k["k3"], k["k4"], 0.0]), "equidistant")
+        return Camera(K, w, h)
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
+        raise InputError(found[0], f"not a TUM-VIE camera calibration ({exc!r})") from None
