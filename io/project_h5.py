@@ -56,6 +56,9 @@ class ProjectH5Recording(H5ColumnsRecording):
             return Camera(f["calibration/K"][()], w, h, dist, str(model))
 
         self.camera = read_h5(self.path, "/calibration", calibration)
+        if "calibration/rectify_map" in f:
+            self.rectify_map = read_h5(self.path, "/calibration/rectify_map", lambda: f["calibration/rectify_map"][()])
+        self.camera_guessed = bool(f["calibration"].attrs.get("guessed", False))
         self.groundtruth = read_h5(self.path, "/groundtruth", self._groundtruth)
 
     @classmethod
@@ -99,7 +102,10 @@ class ProjectH5Writer:
     temporary file is removed.
     """
 
-    def __init__(self, path: str | Path, camera: Camera, compression: str | None = None):
+    def __init__(self, path: str | Path, camera: Camera, compression: str | None = None,
+                 rectify_map: np.ndarray | None = None, camera_guessed: bool = False):
+        """``rectify_map`` (H, W, 2): per-pixel rectified coordinates to keep with the calibration;
+        ``camera_guessed`` marks a calibration that is a placeholder (the input had none)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.camera = camera
@@ -112,6 +118,9 @@ class ProjectH5Writer:
                              compression=compression)
         cal = self._file.create_group("calibration")
         cal.attrs["model"] = camera.model
+        cal.attrs["guessed"] = bool(camera_guessed)
+        if rectify_map is not None:
+            cal["rectify_map"] = np.asarray(rectify_map, dtype=np.float32)
         cal["K"] = camera.K
         cal["dist"] = camera.dist
         cal["resolution"] = np.array([camera.width, camera.height], dtype=np.int64)
