@@ -63,7 +63,10 @@ class MvsecRecording(IndexedRecording):
         return rows[:, 0], rows[:, 1], np.rint(t * 1e6).astype(np.int64), rows[:, 3]
 
     def _t_at(self, i: int) -> int:
-        return int(round(float(read_h5(self.path, f"/{EVENTS}[{i}]", lambda: self._ev[i, 2])) * 1e6))
+        t = float(read_h5(self.path, f"/{EVENTS}[{i}]", lambda: self._ev[i, 2]))
+        if not np.isfinite(t):
+            raise InputError(self.path, "t is not finite (NaN or inf)", f"event {i}")
+        return int(round(t * 1e6))
 
     def _groundtruth(self, gt_path: Path) -> GroundTruth:
         g = self._gt_file["davis/left"] if "davis/left" in self._gt_file else None

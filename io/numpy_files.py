@@ -69,7 +69,11 @@ class NumpyRecording(IndexedRecording):
 
     def _t_at(self, i: int) -> int:
         t = self._cols["t"][i]
-        return int(round(float(t) * 1e6)) if self._seconds else int(t)
+        if not self._seconds:
+            return int(t)
+        if not np.isfinite(t):
+            raise InputError(self.path, "t is not finite (NaN or inf)", f"event {i}")
+        return int(round(float(t) * 1e6))
 
     def _infer_size(self) -> tuple[int, int]:
         if self._n == 0:

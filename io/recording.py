@@ -64,6 +64,7 @@ class Recording(abc.ABC):
         self.camera: Camera | None = None
         self.groundtruth = GroundTruth()
         self.rectify_map: np.ndarray | None = None
+        self.camera_guessed = False  # True when ``camera`` is a placeholder written by ``convert``
         self.check_order = True
 
     @classmethod

@@ -23,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sort", action="store_true", help="accept unsorted timestamps (sorts in memory)")
     p.add_argument("--chunk", type=int, default=1 << 20, metavar="N", help="events per chunk (default 1M)")
     p.add_argument("--compression", choices=("gzip", "lzf"), help="compress the event datasets")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (it shows only on a terminal anyway)")
 
 
 def convert(rec: Recording, output: str | Path, chunk: int = 1 << 20, compression: str | None = None,
@@ -35,7 +35,7 @@ def convert(rec: Recording, output: str | Path, chunk: int = 1 << 20, compressio
     total = rec.event_count() if isinstance(rec, IndexedRecording) else None
     with ProjectH5Writer(output, camera, compression=compression, rectify_map=rec.rectify_map,
                          camera_guessed=guessed) as writer, \
-            tqdm(total=total, unit="ev", unit_scale=True, disable=not progress, file=sys.stderr,
+            tqdm(total=total, unit="ev", unit_scale=True, disable=None if progress else True, file=sys.stderr,
                  desc="convert") as bar:
         gt = rec.groundtruth
         if gt.poses is not None and len(gt.poses):
@@ -51,9 +51,9 @@ def convert(rec: Recording, output: str | Path, chunk: int = 1 << 20, compressio
 
 def run(args: argparse.Namespace) -> int:
     with open_recording(args.input, args.format, sort=args.sort) as rec:
-        if rec.camera is None:
-            print(f"note: {args.input} carries no calibration; writing a 60-degree pinhole placeholder "
-                  "(marked calibration/@guessed)", file=sys.stderr)
         out = convert(rec, args.output, args.chunk, args.compression, progress=not args.quiet)
+        if rec.camera is None:
+            print(f"note: {args.input} carries no calibration; wrote a 60-degree pinhole placeholder "
+                  "(marked calibration/@guessed)", file=sys.stderr)
     print(f"wrote {out}")
     return 0

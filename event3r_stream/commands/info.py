@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from typing import Any
+
+from tqdm import tqdm
 
 from ..io import Recording, open_recording
 
@@ -16,22 +19,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", help="read as this format instead of detecting it")
     p.add_argument("--sort", action="store_true", help="accept unsorted timestamps (sorts in memory)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    p.add_argument("--quick", action="store_true",
+                   help="trust the file's index instead of reading (and so checking) every event")
 
 
-def describe(rec: Recording) -> dict[str, Any]:
-    """The facts ``info`` prints, as a dict (times in microseconds and seconds)."""
-    n = rec.event_count()
+def scan(rec: Recording, progress: bool = False) -> tuple[int, int | None, int | None]:
+    """Read every event once (validating it): count, first and last timestamp."""
+    n, t0, t1 = 0, None, None
+    with tqdm(unit="ev", unit_scale=True, disable=None if progress else True, file=sys.stderr, desc="read") as bar:
+        for chunk in rec.chunks():
+            if len(chunk):
+                t0 = int(chunk.t[0]) if t0 is None else t0
+                t1 = int(chunk.t[-1])
+                n += len(chunk)
+                bar.update(len(chunk))
+    return n, t0, t1
+
+
+def describe(rec: Recording, full: bool = True, progress: bool = False) -> dict[str, Any]:
+    """The facts ``info`` prints, as a dict (times in microseconds and seconds). ``full`` reads
+    every event (so bad data is found); otherwise counts and times come from the index."""
+    if full:
+        n, t0, t1 = scan(rec, progress)
+    else:
+        n = rec.event_count()
+        t0, t1 = rec.time_range() if n else (None, None)
     w, h = rec.sensor_size
     out: dict[str, Any] = {"file": str(rec.path), "format": rec.format, "width": w, "height": h, "events": n}
     if n:
-        t0, t1 = rec.time_range()
         duration = (t1 - t0) * 1e-6
         out.update(t_first_us=t0, t_last_us=t1, duration_s=duration,
                    event_rate_per_s=n / duration if duration > 0 else None)
     cam = rec.camera
     out["calibration"] = None if cam is None else {
         "model": cam.model, "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "dist": cam.dist.tolist(),
-        "guessed": bool(getattr(rec, "camera_guessed", False))}
+        "guessed": rec.camera_guessed}
     out["rectify_map"] = rec.rectify_map is not None
     gt = rec.groundtruth
     out["groundtruth"] = {
@@ -63,6 +85,6 @@ def format_text(d: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     with open_recording(args.file, args.format, sort=args.sort) as rec:
-        d = describe(rec)
+        d = describe(rec, full=not args.quick, progress=True)
     print(json.dumps(d) if args.json else format_text(d))
     return 0
