@@ -130,16 +130,21 @@ class PropheseeRawRecording(StreamedRecording):
                 yield decoder.decode(np.frombuffer(data[:cut], dtype=decoder.dtype))
 
 
-def _ffill(mask: np.ndarray, values: np.ndarray, initial: int) -> np.ndarray:
-    """For each word, the latest of ``values`` (one per set ``mask`` position) so far, or ``initial``."""
+def _latest(where: np.ndarray, values: np.ndarray, initial: int, at: np.ndarray) -> np.ndarray:
+    """For each position in ``at``, the last of ``values`` (set at sorted positions ``where``)
+    at or before it, or ``initial`` when there is none."""
     table = np.empty(len(values) + 1, dtype=np.int64)
     table[0] = initial
     table[1:] = values
-    return table[np.cumsum(mask)]
+    return table[np.searchsorted(where, at, side="right")]
 
 
 class Evt3Decoder:
-    """EVT 3.0: 16-bit words; state (time base, row, vector base) carries across blocks."""
+    """EVT 3.0: 16-bit words; state (time base, row, vector base) carries across blocks.
+
+    Work is done on the positions of each word kind (``searchsorted`` finds the latest time,
+    row and vector base before every event word), not on every word of the block.
+    """
 
     word_bytes = 2
     dtype = np.dtype("<u2")
@@ -149,50 +154,52 @@ class Evt3Decoder:
         self.time_high_raw = 0
         self.time_low = 0
         self.y = 0
-        self.base_x = 0
+        self.next_x = 0  # where the next vector word starts
         self.pol = 0
 
     def decode(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         kind = w >> 12
-        d = (w & 0xFFF).astype(np.int64)
-        # time base
-        is_th = kind == 0x8
-        th_raw = d[is_th]
+        data = w & 0xFFF
+        at = {k: np.flatnonzero(kind == k) for k in (0x0, 0x3, 0x6, 0x8)}
+        ev_pos = np.flatnonzero((kind == 0x2) | (kind == 0x4) | (kind == 0x5))
+        # time base: TIME_HIGH with 24-bit wraps, then TIME_LOW
+        th_raw = data[at[0x8]].astype(np.int64)
         wraps = np.cumsum(np.diff(th_raw, prepend=self.time_high_raw) < 0)
         base = self.time_high - self.time_high_raw if self.time_high >= 0 else 0
         th_full = th_raw + base + 4096 * wraps
+        th = _latest(at[0x8], th_full, self.time_high, ev_pos)
+        tl_vals = data[at[0x6]].astype(np.int64)
+        y_vals = (data[at[0x0]] & 0x7FF).astype(np.int64)
+        # vector words: each starts where the previous one of its row segment ended
+        k = kind[ev_pos]
+        dv = data[ev_pos].astype(np.int64)
+        is_vec = k != 0x2
+        vec_pos = ev_pos[is_vec]
+        step = np.where(k[is_vec] == 0x4, 12, 8)
+        steps_before = np.concatenate([[0], np.cumsum(step)])  # vector pixels consumed before each
+        b3 = data[at[0x3]].astype(np.int64)
+        anchor_vals = (b3 & 0x7FF) - steps_before[np.searchsorted(vec_pos, at[0x3])]
+        anchor = _latest(at[0x3], anchor_vals, self.next_x, vec_pos)
+        mask = np.where(is_vec, np.where(k == 0x5, dv & 0xFF, dv), 1)
+        bx = dv & 0x7FF
+        bx[is_vec] = anchor + steps_before[:-1]
+        bp = dv >> 11
+        bp[is_vec] = _latest(at[0x3], b3 >> 11, self.pol, vec_pos)
+        t = (th << 12) | _latest(at[0x6], tl_vals, self.time_low, ev_pos)
+        y = _latest(at[0x0], y_vals, self.y, ev_pos)
+        # carry the state to the next block
         if len(th_raw):
-            self.time_high_raw = int(th_raw[-1])
-        th = _ffill(is_th, th_full, self.time_high)
-        is_tl = kind == 0x6
-        tl = _ffill(is_tl, d[is_tl], self.time_low)
-        # row, vector base and polarity
-        is_y = kind == 0x0
-        y = _ffill(is_y, d[is_y] & 0x7FF, self.y)
-        is_base = kind == 0x3
-        step = np.where(kind == 0x4, 12, np.where(kind == 0x5, 8, 0))
-        before = np.cumsum(step) - step  # vector bits consumed before each word
-        anchor = _ffill(is_base, (d[is_base] & 0x7FF) - before[is_base], self.base_x)
-        pol = _ffill(is_base, d[is_base] >> 11, self.pol)
-        # events: single (0x2) and vectors (0x4: 12 pixels, 0x5: 8 pixels)
-        ev = (kind == 0x2) | (kind == 0x4) | (kind == 0x5)
-        ev &= th >= 0
-        k = kind[ev]
-        single = k == 0x2
-        dv = d[ev]
-        mask = np.where(single, 1, np.where(k == 0x5, dv & 0xFF, dv))
-        bx = np.where(single, dv & 0x7FF, anchor[ev] + before[ev])
-        bp = np.where(single, dv >> 11, pol[ev])
-        rows, bits = np.nonzero((mask[:, None].astype(np.uint16) >> _BITS12) & 1)
-        t = (th[ev] << 12) | tl[ev]
-        # carry the state
-        if len(w):
-            self.time_high = int(th[-1])
-            self.time_low = int(tl[-1])
-            self.y = int(y[-1])
-            self.base_x = int(anchor[-1] + before[-1] + step[-1])
-            self.pol = int(pol[-1])
-        return (bx[rows] + bits, y[ev][rows], t[rows], bp[rows])
+            self.time_high, self.time_high_raw = int(th_full[-1]), int(th_raw[-1])
+        if len(tl_vals):
+            self.time_low = int(tl_vals[-1])
+        if len(y_vals):
+            self.y = int(y_vals[-1])
+        if len(b3):
+            self.next_x, self.pol = int(anchor_vals[-1]), int(b3[-1] >> 11)
+        self.next_x += int(steps_before[-1])
+        keep = th >= 0  # no time base before the first TIME_HIGH
+        rows, bits = np.nonzero((mask[keep, None].astype(np.uint16) >> _BITS12) & 1)
+        return bx[keep][rows] + bits, y[keep][rows], t[keep][rows], bp[keep][rows]
 
 
 class Evt2Decoder:
@@ -214,10 +221,11 @@ class Evt2Decoder:
         th_full = th_raw + base + (1 << 28) * wraps
         if len(th_raw):
             self.time_high_raw = int(th_raw[-1])
-        th = _ffill(is_th, th_full, self.time_high)
-        if len(w):
-            self.time_high = int(th[-1])
-        ev = ((kind == 0x0) | (kind == 0x1)) & (th >= 0)
-        e = w[ev]
-        t = (th[ev] << 6) | ((e >> 22) & 0x3F).astype(np.int64)
+        ev = np.flatnonzero((kind == 0x0) | (kind == 0x1))
+        th = _latest(np.flatnonzero(is_th), th_full, self.time_high, ev)
+        if len(th_raw):
+            self.time_high = int(th_full[-1])
+        keep = th >= 0  # no time base before the first TIME_HIGH
+        e = w[ev[keep]]
+        t = (th[keep] << 6) | ((e >> 22) & 0x3F).astype(np.int64)
         return (e >> 11) & 0x7FF, e & 0x7FF, t, (e >> 28).astype(np.int8)
