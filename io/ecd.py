@@ -17,7 +17,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import InputError
-from .recording import GroundTruth, StreamedRecording, register_format
+from .recording import GroundTruth, StreamedRecording, register_format, require_nonempty_file
 from .text_events import iter_text_blocks, looks_like_event_text
 from .tum import read_tum
 
@@ -35,8 +35,7 @@ class EcdRecording(StreamedRecording):
     def __init__(self, path: str | Path):
         super().__init__(path)
         self.events_file = find_events_file(self.path)
-        if self.events_file.stat().st_size == 0:
-            raise InputError(self.events_file, "the file is empty")
+        require_nonempty_file(self.events_file)
         folder = self.events_file.parent
         self._size = image_size(folder / "images") or SENSOR
         calib = folder / "calib.txt"

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, first_line
-from .recording import IndexedRecording, register_format
+from .recording import IndexedRecording, register_format, require_nonempty_file
 
 _SCAN = 1 << 22
 
@@ -30,10 +30,7 @@ class NumpyRecording(IndexedRecording):
 
     def __init__(self, path: str | Path):
         super().__init__(path)
-        if not self.path.is_file():
-            raise InputError(self.path, "not a file")
-        if self.path.stat().st_size == 0:
-            raise InputError(self.path, "the file is empty")
+        require_nonempty_file(self.path)
         try:
             cols, size = _open_npz(self.path) if zipfile.is_zipfile(self.path) else _open_npy(self.path)
         except InputError:

@@ -21,7 +21,7 @@ from typing import BinaryIO, Iterator
 import numpy as np
 
 from ..errors import InputError
-from .recording import StreamedRecording, register_format
+from .recording import StreamedRecording, register_format, require_nonempty_file
 
 BLOCK_BYTES = 1 << 23
 FALLBACK_SIZE = (1280, 720)
@@ -90,8 +90,7 @@ class PropheseeRawRecording(StreamedRecording):
 
     def __init__(self, path: str | Path):
         super().__init__(path)
-        if not self.path.is_file():
-            raise InputError(self.path, "not a file")
+        require_nonempty_file(self.path)
         with open(self.path, "rb") as fh:
             self.header, self._data_offset = read_header(fh, self.path)
         self.version = evt_version(self.header)

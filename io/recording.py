@@ -110,6 +110,14 @@ class Recording(abc.ABC):
         self.close()
 
 
+def require_nonempty_file(path: Path) -> None:
+    """InputError unless ``path`` is a file with content."""
+    if not path.is_file():
+        raise InputError(path, "not a file")
+    if path.stat().st_size == 0:
+        raise InputError(path, "the file is empty")
+
+
 class IndexedRecording(Recording):
     """A format whose events are arrays addressable by index (HDF5 datasets, memory maps).
 

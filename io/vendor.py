@@ -13,7 +13,7 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import InputError, first_line
-from .recording import StreamedRecording, register_format
+from .recording import StreamedRecording, register_format, require_nonempty_file
 
 MAGIC = {"aedat": b"#!AER-DAT4.0\r\n", "es": b"Event Stream"}
 
@@ -33,10 +33,7 @@ class FaeryRecording(StreamedRecording):
 
     def __init__(self, path: str | Path):
         super().__init__(path)
-        if not self.path.is_file():
-            raise InputError(self.path, "not a file")
-        if self.path.stat().st_size == 0:
-            raise InputError(self.path, "the file is empty")
+        require_nonempty_file(self.path)
         try:
             self._decoder = _faery().events_stream_from_file(self.path, file_type=self.file_type)
             self._size = tuple(int(v) for v in self._decoder.dimensions())
