@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import InputError
 from .h5_events import is_h5_with, open_h5, read_h5, require
 from .recording import GroundTruth, IndexedRecording, register_format
-from .tum import matrices_to_tum
+from ..poses import tum_rows
 
 EVENTS = "davis/left/events"
 SENSOR = (346, 260)
@@ -74,7 +74,7 @@ class MvsecRecording(IndexedRecording):
         if g is None:
             return gt
         if "pose" in g and "pose_ts" in g:
-            gt.poses = matrices_to_tum(g["pose_ts"][()], g["pose"][()])
+            gt.poses = tum_rows(g["pose_ts"][()], g["pose"][()])
         for name in ("depth_image_raw", "depth_image_rect"):
             if name in g and f"{name}_ts" in g:
                 depth = g[name]

@@ -18,6 +18,7 @@ from ..errors import InputError
 from ..ply import decode_ply, encode_ply
 from ..poses import format_tum
 from .files import atomic_path, write_bytes_atomic
+from .tum import read_tum
 
 TRAJECTORY = "trajectory.tum"
 KEYFRAMES = "keyframes.h5"
@@ -42,21 +43,8 @@ def write_trajectory(path: str | Path, rows: np.ndarray) -> None:
 
 
 def read_trajectory(path: str | Path) -> np.ndarray:
-    """``(N, 8)`` rows of a TUM file (``#`` comments and blank lines skipped)."""
-    rows = []
-    for number, line in enumerate(Path(path).read_text().splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.replace(",", " ").split()
-        try:
-            values = [float(v) for v in parts]
-        except ValueError:
-            raise InputError(path, f"not a number in {line!r}", f"line {number}") from None
-        if len(values) != 8:
-            raise InputError(path, f"expected 8 numbers (t tx ty tz qx qy qz qw), got {len(values)}", f"line {number}")
-        rows.append(values)
-    return np.array(rows, dtype=np.float64).reshape(-1, 8)
+    """``(N, 8)`` rows of a TUM file."""
+    return read_tum(Path(path))
 
 
 def write_keyframes(path: str | Path, kf: KeyframeArrays) -> None:

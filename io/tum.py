@@ -1,6 +1,7 @@
-"""Trajectories as TUM rows ``t tx ty tz qx qy qz qw`` (t in seconds, camera-to-world).
+"""Pose files as TUM rows ``t tx ty tz qx qy qz qw`` (t in seconds, camera-to-world).
 
-Ground truth of every format is converted to this one layout (``GroundTruth.poses``).
+Ground truth of every format is converted to this one layout (``GroundTruth.poses``);
+matrix conversions are in :mod:`event3r_stream.poses`.
 """
 
 from __future__ import annotations
@@ -8,25 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..errors import InputError
-
-
-def matrices_to_tum(t_s: np.ndarray, T_wc: np.ndarray) -> np.ndarray:
-    """``(N,)`` seconds and ``(N, 4, 4)`` camera-to-world matrices -> ``(N, 8)`` TUM rows."""
-    T_wc = np.asarray(T_wc, dtype=np.float64)
-    q = Rotation.from_matrix(T_wc[:, :3, :3]).as_quat()  # x y z w
-    return np.column_stack([np.asarray(t_s, dtype=np.float64), T_wc[:, :3, 3], q])
-
-
-def tum_to_matrices(rows: np.ndarray) -> np.ndarray:
-    """``(N, 8)`` TUM rows -> ``(N, 4, 4)`` camera-to-world matrices."""
-    rows = np.asarray(rows, dtype=np.float64)
-    T = np.tile(np.eye(4), (len(rows), 1, 1))
-    T[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
-    T[:, :3, 3] = rows[:, 1:4]
-    return T
 
 
 def read_tum(path: Path, t_scale: float = 1.0, columns: int = 8) -> np.ndarray:

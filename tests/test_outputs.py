@@ -25,7 +25,7 @@ def test_tum_round_trip_keeps_poses(tmp_path):
 def test_tum_malformed_line_names_the_line(tmp_path):
     p = tmp_path / "bad.tum"
     p.write_text("# comment\n0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 1\n")
-    with pytest.raises(InputError, match=r"bad.tum: line 3: expected 8 numbers"):
+    with pytest.raises(InputError, match=r"bad.tum: line 3: expected 8 numbers, got 7"):
         outputs.read_trajectory(p)
 
 

@@ -11,7 +11,7 @@ from event3r_stream.errors import InputError
 from event3r_stream.events import Events
 from event3r_stream.io import open_recording
 from event3r_stream.io.project_h5 import ProjectH5Writer, write_project_h5
-from event3r_stream.io.tum import tum_to_matrices
+from event3r_stream.poses import matrices
 
 
 def read_all(rec, **kw) -> Events:
@@ -131,7 +131,7 @@ def test_mvsec_events_and_groundtruth(tmp_path):
         got = read_all(rec, max_events=999)
         assert np.array_equal(got.t, np.rint(rows[:, 2] * 1e6).astype(np.int64)) and np.array_equal(got.x, ev.x)
         poses = rec.groundtruth.poses
-        assert poses.shape == (3, 8) and np.allclose(tum_to_matrices(poses), T)
+        assert poses.shape == (3, 8) and np.allclose(matrices(poses), T)
         assert np.allclose(poses[2, 4:], [0, 0, np.sqrt(0.5), np.sqrt(0.5)])  # qx qy qz qw
         assert rec.groundtruth.load_depth(1).shape == (260, 346)
         t0 = int(got.t[1000])
