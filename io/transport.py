@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import json
 import logging
 import math
@@ -28,7 +29,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 import numpy as np
 import zenoh
@@ -36,6 +37,9 @@ import zenoh
 from ..errors import InputError
 from ..events import Events
 from . import wire
+
+if TYPE_CHECKING:
+    from .ros2 import Ros2Publisher
 
 log = logging.getLogger(__name__)
 
@@ -166,6 +170,10 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str = HUB) -> Non
                    help="connect endpoint, e.g. a router's tcp/host:7447 (repeatable)")
     g.add_argument("--zenoh-config", metavar="FILE", help="a zenoh JSON5 config file (flags override it)")
     g.add_argument("--zenoh-mode", choices=["peer", "client"], help="session mode (default: peer)")
+    if role == HUB:
+        g.add_argument("--ros2", choices=["rmw_zenoh", "bridge"],
+                       help="also publish map and pose as ROS 2 messages in this key layout")
+        g.add_argument("--ros2-domain", type=int, default=0, metavar="N", help="ROS_DOMAIN_ID for --ros2 rmw_zenoh")
     parser.set_defaults(_zenoh_role=role)
 
 
@@ -174,6 +182,16 @@ def session_config(args: argparse.Namespace) -> zenoh.Config:
     return zenoh_config(
         args.zenoh_listen, args.zenoh_connect, args.zenoh_config, args.zenoh_mode, getattr(args, "_zenoh_role", HUB)
     )
+
+
+def run_publisher(session: zenoh.Session, args: argparse.Namespace, **options: Any) -> "RunPublisher":
+    """The :class:`RunPublisher` that ``--run`` and ``--ros2`` (:func:`add_zenoh_arguments`) ask for."""
+    ros2 = None
+    if getattr(args, "ros2", None):
+        from .ros2 import Ros2Publisher
+
+        ros2 = Ros2Publisher(session, args.run, style=args.ros2, domain_id=args.ros2_domain)
+    return RunPublisher(session, args.run, ros2=ros2, **options)
 
 
 # ---------------------------------------------------------------- publishing a run
@@ -196,7 +214,7 @@ class RunPublisher:
         *,
         heartbeat_s: float = 1.0,
         max_queue: int = 256,
-        ros2: "Any | None" = None,
+        ros2: "Ros2Publisher | None" = None,
     ):
         self.keys = Keys(run)
         self.epoch = secrets.randbits(63)
@@ -220,6 +238,7 @@ class RunPublisher:
         self._cv = threading.Condition()
         self._busy = False
         self._closing = False
+        self._last_status = -math.inf
         self._thread = threading.Thread(target=self._send_loop, name=f"zenoh-pub-{run}", daemon=True)
         self._thread.start()
 
@@ -228,16 +247,16 @@ class RunPublisher:
     def pose(self, t_s: float, T_wc: np.ndarray, keyframe_id: int = -1, quality: float = math.nan) -> None:
         """The pose of one processed window (camera-to-world, at its centre-bin time)."""
         msg = wire.Pose(self._next("pose"), float(t_s), np.asarray(T_wc), int(keyframe_id), float(quality))
-        self._enqueue(self._pose_pub, wire.encode(msg))
+        self._enqueue(functools.partial(self._put, self._pose_pub, wire.encode(msg)))
         if self._ros2 is not None:
-            self._ros2.pose(t_s, T_wc)
+            self._enqueue(functools.partial(self._ros2.pose, float(t_s), np.array(T_wc, np.float64)))
 
     def keyframe(
         self, kf_id: int, t_s: float, T_wc: np.ndarray, K: np.ndarray, depth: np.ndarray, conf: np.ndarray
     ) -> None:
         """A new or re-optimized keyframe on ``keyframe/<id>``."""
         msg = wire.Keyframe(int(kf_id), float(t_s), np.asarray(T_wc), np.asarray(K), depth, conf)
-        self._enqueue(self.keys.keyframe(int(kf_id)), wire.encode(msg))
+        self._enqueue(functools.partial(self._put, self.keys.keyframe(int(kf_id)), wire.encode(msg)))
 
     def map_delta(
         self,
@@ -253,7 +272,9 @@ class RunPublisher:
         version = self.map_version + 1 if version is None else int(version)
         removed = np.zeros(0, np.uint64) if removed is None else removed
         msg = wire.MapDelta(self.epoch, version, self.map_version, ids, points, conf, removed)
-        self._enqueue(self._delta_pub, wire.encode(msg), ros_map=True)
+        self._enqueue(functools.partial(self._put, self._delta_pub, wire.encode(msg)))
+        if self._ros2 is not None and self._map_provider is not None:
+            self._enqueue(functools.partial(self._ros2.maybe_map, self._map_provider))
         self.map_version = version
         return version
 
@@ -262,7 +283,7 @@ class RunPublisher:
         status = wire.Status.from_dict({**(values or {}), **fields})
         with self._cv:
             self._status = status
-        self._enqueue(self._status_pub, self._encode_status())
+        self._enqueue(self._send_status)
 
     def serve(self, map_provider: MapProvider | None = None, trajectory_provider: TrajectoryProvider | None = None) -> None:
         """Answer the ``map`` and ``trajectory`` queryables from the providers.
@@ -302,7 +323,7 @@ class RunPublisher:
             return
         with self._cv:
             self._status = wire.Status.from_dict({**self._status.to_dict(), "state": state})
-        self._enqueue(self._status_pub, self._encode_status())
+        self._enqueue(self._send_status)
         self.flush(timeout)
         with self._cv:
             self._closing = True
@@ -335,16 +356,19 @@ class RunPublisher:
             fields = {**self._status.to_dict(), "map_version": max(self._status.map_version, self.map_version)}
             return wire.encode(wire.Status.from_dict(fields, seq=self._seq["status"]))
 
-    def _enqueue(self, target: Any, payload: bytes, ros_map: bool = False) -> None:
+    def _enqueue(self, send: Callable[[], Any]) -> None:
         with self._cv:
             if len(self._queue) >= self._max_queue:
                 self._queue.popleft()
                 self.dropped += 1
-            self._queue.append((target, payload, ros_map))
+            self._queue.append(send)
             self._cv.notify_all()
 
+    def _send_status(self) -> None:
+        self._put(self._status_pub, self._encode_status())
+        self._last_status = time.monotonic()
+
     def _send_loop(self) -> None:
-        last_status = time.monotonic()
         while True:
             with self._cv:
                 self._cv.wait_for(lambda: self._queue or self._closing, self._heartbeat_s)
@@ -353,15 +377,13 @@ class RunPublisher:
                 items = list(self._queue)
                 self._queue.clear()
                 self._busy = True
-            for target, payload, ros_map in items:
-                self._put(target, payload)
-                if target is self._status_pub:
-                    last_status = time.monotonic()
-                if ros_map and self._ros2 is not None and self._map_provider is not None:
-                    self._ros2.maybe_map(self._map_provider)
-            if time.monotonic() - last_status >= self._heartbeat_s:
-                self._put(self._status_pub, self._encode_status())
-                last_status = time.monotonic()
+            for send in items:
+                try:
+                    send()
+                except Exception:  # one bad payload (e.g. a ROS message) must not stop the sender
+                    log.exception("publishing failed")
+            if time.monotonic() - self._last_status >= self._heartbeat_s:
+                self._send_status()
             with self._cv:
                 self._busy = False
                 self._cv.notify_all()

@@ -1,0 +1,109 @@
+"""``event3r-stream publish-events FILE``: replay a recording onto ``event3r/<run>/events``.
+
+Cuts the recording into packets of ``--packet-ms`` of events and sends each when its time
+window has passed at ``--speed`` times real time, so a live pipeline sees the stream as a camera
+would deliver it. The last packet carries the end-of-stream flag (also after Ctrl-C).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+from tqdm import tqdm
+
+from ..errors import InputError
+from ..events import Events
+from ..io import open_recording
+from ..io.transport import CLIENT, EventPublisher, add_zenoh_arguments, open_session, session_config
+
+HELP = "replay an event recording onto event3r/<run>/events at real-time speed (drives live mode)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", type=Path, metavar="FILE", help="any recording open_recording reads")
+    p.add_argument("--format", help="the recording's format (default: detected)")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X",
+                   help="times real time (default 1; 0 sends as fast as possible)")
+    p.add_argument("--packet-ms", type=float, default=10.0, metavar="MS", help="time span of one packet")
+    p.add_argument("--max-packet-events", type=int, default=200_000, metavar="N",
+                   help="split packets holding more events than this")
+    p.add_argument("--events-key", metavar="KEY", help="publish here instead of event3r/<run>/events")
+    p.add_argument("--wait-subscriber", type=float, default=5.0, metavar="S",
+                   help="wait up to S seconds for a subscriber before starting")
+    add_zenoh_arguments(p, role=CLIENT)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.speed < 0 or not np.isfinite(args.speed):
+        raise InputError("--speed", f"{args.speed} is not a speed (>= 0)")
+    if args.packet_ms <= 0 or args.max_packet_events <= 0:
+        raise InputError("--packet-ms", "packet size must be positive")
+    with open_recording(args.file, args.format) as rec:
+        t_first, t_last = rec.time_range()
+        width, height = rec.sensor_size
+        session = open_session(session_config(args))
+        pub = EventPublisher(session, args.run, key=args.events_key)
+        try:
+            if not pub.wait_for_subscriber(args.wait_subscriber):
+                print(f"no subscriber on {pub.key} after {args.wait_subscriber:g} s; publishing anyway")
+            sent, wall = _replay(args, pub, rec.chunks(), t_first, t_last)
+        finally:
+            pub.publish(Events.empty(width, height), end_of_stream=True)
+            pub.close()
+            session.close()
+    stream_s = (t_last - t_first) / 1e6
+    print(f"published {sent[1]} events in {sent[0]} packets on {pub.key}: {stream_s:.2f} s of stream "
+          f"in {wall:.2f} s ({stream_s / max(wall, 1e-9):.2f}x real time)")
+    return 0
+
+
+def _replay(
+    args: argparse.Namespace, pub: EventPublisher, chunks: Iterable[Events], t_first: int, t_last: int
+) -> tuple[tuple[int, int], float]:
+    dt_us = int(round(args.packet_ms * 1000))
+    start = time.monotonic()
+    packets = events = 0
+    with tqdm(total=round((t_last - t_first) / 1e6, 3), desc="publish-events", unit=" s") as bar:
+        for window_end, packet in packets_of(chunks, t_first, dt_us, args.max_packet_events):
+            if args.speed > 0:
+                delay = start + (window_end - t_first) / 1e6 / args.speed - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            pub.publish(packet)
+            packets += 1
+            events += len(packet)
+            bar.update((min(window_end, t_last) - t_first) / 1e6 - bar.n)
+            bar.set_postfix(events=events, refresh=False)
+    return (packets, events), time.monotonic() - start
+
+
+def packets_of(
+    chunks: Iterable[Events], t_first: int, dt_us: int, max_events: int
+) -> Iterator[tuple[int, Events]]:
+    """``(window end in us, events)`` for each non-empty ``dt_us`` window from ``t_first`` on,
+    windows of more than ``max_events`` events split in several packets."""
+    pending: list[Events] = []
+    end = t_first + dt_us
+    for chunk in chunks:
+        while len(chunk):
+            i = int(np.searchsorted(chunk.t, end, side="left"))
+            if i:
+                pending.append(chunk[:i])
+            chunk = chunk[i:]
+            if len(chunk):  # the window is complete
+                yield from _split(end, pending, max_events)
+                pending = []
+                end += ((int(chunk.t[0]) - end) // dt_us + 1) * dt_us
+    yield from _split(end, pending, max_events)
+
+
+def _split(end: int, parts: list[Events], max_events: int) -> Iterator[tuple[int, Events]]:
+    if not parts:
+        return
+    packet = Events.concatenate(parts)
+    for i in range(0, len(packet), max_events):
+        yield end, packet[i : i + max_events]
