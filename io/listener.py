@@ -85,7 +85,8 @@ class RunListener:
     Subscriber callbacks only enqueue raw payloads; one worker thread decodes and applies them,
     so zenoh's threads are never held. Malformed payloads are counted and skipped. A map delta
     that does not follow on triggers a fetch of the whole map from ``event3r/<run>/map``; a gap
-    in the pose sequence triggers a fetch of ``event3r/<run>/trajectory``.
+    in the pose sequence (or poses before any trajectory came) triggers a fetch of
+    ``event3r/<run>/trajectory``.
     """
 
     def __init__(
@@ -112,6 +113,7 @@ class RunListener:
         self._refetch_interval = refetch_interval_s
         self._last_fetch = {"map": -np.inf, "trajectory": -np.inf}
         self._next_pose: int | None = None
+        self._have_trajectory = False
         self._lock = threading.Lock()
         self._inbox: queue.Queue = queue.Queue(max_inbox)
         self._stop = threading.Event()
@@ -128,12 +130,13 @@ class RunListener:
 
     # -- queries from the owner
 
-    def sync(self, timeout: float | None = None) -> bool:
-        """Fetch the whole map and trajectory now (joining late); True if the map came."""
+    def sync(self, timeout: float = 5.0) -> bool:
+        """Fetch the whole map and trajectory now (joining late), waiting up to ``timeout`` for
+        the run's queryables to appear; True if the map came."""
         done = threading.Event()
         result: dict[str, bool] = {}
-        self._inbox.put(("sync", (done, result)))
-        done.wait(timeout)
+        self._inbox.put(("sync", (done, result, timeout)))
+        done.wait(2 * timeout + 2 * self._fetch_timeout)
         return result.get("map", False)
 
     def map(self) -> wire.MapSnapshot:
@@ -203,9 +206,9 @@ class RunListener:
                 continue
             try:
                 if kind == "sync":
-                    done, result = item
-                    result["map"] = self._fetch_map()
-                    result["trajectory"] = self._fetch_trajectory()
+                    done, result, wait_s = item
+                    result["map"] = self._fetch_map(wait_s=wait_s)
+                    result["trajectory"] = self._fetch_trajectory(wait_s=wait_s)
                     done.set()
                 else:
                     self._handle(kind, *item)
@@ -227,7 +230,7 @@ class RunListener:
                 self._trajectory[pose.t_s] = tum_rows(np.array([pose.t_s]), pose.T_wc)[0]
                 self.counts["poses"] += 1
                 self.counts["pose_gaps"] += gap
-            if gap:
+            if gap or not self._have_trajectory:
                 self._fetch_trajectory(rate_limited=True)
         elif kind == "keyframe":
             kf = wire.decode(data, key, wire.Keyframe)
@@ -255,24 +258,25 @@ class RunListener:
             if self.mirror.apply(delta) is Applied.GAP:
                 self.mirror.apply(delta, force=True)  # no usable snapshot: best effort
 
-    def _fetch_map(self, rate_limited: bool = False) -> bool:
+    def _fetch_map(self, rate_limited: bool = False, wait_s: float = 0.0) -> bool:
         if not self._may_fetch("map", rate_limited):
             return False
-        snap = fetch(self._session, self.keys.map, wire.MapSnapshot, self._fetch_timeout)
+        snap = fetch(self._session, self.keys.map, wire.MapSnapshot, self._fetch_timeout, wait_s)
         with self._lock:
             self.counts["map_fetches"] += 1
             if snap is not None:
                 self.mirror.offer(snap)
         return snap is not None
 
-    def _fetch_trajectory(self, rate_limited: bool = False) -> bool:
+    def _fetch_trajectory(self, rate_limited: bool = False, wait_s: float = 0.0) -> bool:
         if not self._may_fetch("trajectory", rate_limited):
             return False
-        traj = fetch(self._session, self.keys.trajectory, wire.Trajectory, self._fetch_timeout)
+        traj = fetch(self._session, self.keys.trajectory, wire.Trajectory, self._fetch_timeout, wait_s)
         with self._lock:
             self.counts["trajectory_fetches"] += 1
             if traj is not None:
                 self._trajectory.update((float(r[0]), r.copy()) for r in traj.rows)
+                self._have_trajectory = True
         return traj is not None
 
     def _may_fetch(self, what: str, rate_limited: bool) -> bool:

@@ -44,6 +44,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 DEFAULT_RUN = "default"
 ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(wire.SCHEMA)
 HUB, CLIENT = "hub", "client"
@@ -111,8 +112,9 @@ def zenoh_config(
     """A session config; explicit ``listen``, ``connect`` and ``mode`` override the rest.
 
     Without a ``config_file``: peer mode, multicast scouting off, and with no endpoints given a
-    ``hub`` listens on ``tcp/127.0.0.1:7447`` while a ``client`` connects to it. A
-    ``config_file`` (zenoh JSON5) is taken as the whole configuration instead.
+    ``hub`` listens on ``tcp/127.0.0.1:7447`` while a ``client`` connects to it (and listens on
+    a free loopback port only). A ``config_file`` (zenoh JSON5) is taken as the whole
+    configuration instead.
     """
     if config_file is not None:
         path = Path(config_file)
@@ -128,6 +130,8 @@ def zenoh_config(
         _insert(conf, "scouting/multicast/enabled", False, "scouting")
         if not listen and not connect:
             listen, connect = ([DEFAULT_ENDPOINT], []) if role == HUB else ([], [DEFAULT_ENDPOINT])
+        # zenoh's own default would listen on every interface
+        listen = listen or [LOOPBACK_ANY_PORT]
     if mode is not None:
         _insert(conf, "mode", mode, "--zenoh-mode")
     if listen:
@@ -406,26 +410,45 @@ class RunPublisher:
 
     @staticmethod
     def _answer(query: zenoh.Query, key: str, make: Callable[[], wire.Message]) -> None:
-        try:
-            payload = wire.encode(make())
-        except Exception as exc:  # a provider failure must reach the querier, not kill zenoh's thread
-            log.warning("queryable %s failed: %s", key, exc)
-            query.reply_err(f"{type(exc).__name__}: {exc}")
-            return
-        query.reply(key, payload, encoding=ENCODING)
+        # ``with``: the query is finalized on return even if something (a log record holding the
+        # exception and so this frame) keeps the Python object alive; else the querier would wait.
+        with query:
+            try:
+                payload = wire.encode(make())
+            except Exception as exc:  # a provider failure must reach the querier, not kill zenoh's thread
+                message = f"{type(exc).__name__}: {exc}"
+                log.warning("queryable %s failed: %s", key, message)
+                query.reply_err(message)
+                return
+            query.reply(key, payload, encoding=ENCODING)
 
 
-def fetch(session: zenoh.Session, key: str, expect: type, timeout: float = 5.0) -> Any | None:
-    """Query ``key`` and decode the first good reply as ``expect``; None when nobody answers."""
-    for reply in session.get(key, timeout=timeout):
-        if reply.ok is None:
-            log.warning("%s answered an error: %s", key, reply.err.payload.to_string())
-            continue
-        try:
-            return wire.decode(reply.ok.payload.to_bytes(), key, expect)
-        except InputError as exc:
-            log.warning("%s", exc)
-    return None
+def fetch(
+    session: zenoh.Session, key: str, expect: type, timeout: float = 5.0, wait_s: float = 0.0
+) -> Any | None:
+    """Query ``key`` and decode the first good reply as ``expect``; None when nobody answers.
+
+    Waits up to ``wait_s`` for a queryable to appear first (a session that has just connected
+    learns the other side's queryables a moment later); ``timeout`` bounds the query itself.
+    """
+    deadline = time.monotonic() + wait_s
+    querier = session.declare_querier(key, timeout=timeout)
+    try:
+        while not querier.matching_status.matching:
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.01)
+        for reply in querier.get():
+            if reply.ok is None:
+                log.warning("%s answered an error: %s", key, reply.err.payload.to_string())
+                continue
+            try:
+                return wire.decode(reply.ok.payload.to_bytes(), key, expect)
+            except InputError as exc:
+                log.warning("%s", exc)
+        return None
+    finally:
+        querier.undeclare()
 
 
 # ---------------------------------------------------------------- event packets

@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     started = time.monotonic()
     try:
         with _sigterm_as_interrupt():
-            joined = listener.sync(timeout=args.join_timeout + 1.0)
+            joined = listener.sync(timeout=args.join_timeout)
             st = listener.stats()
             if joined:
                 print(f"joined run {args.run!r}: map of {st['map_points']} points (version {st['map_version']}), "
