@@ -104,8 +104,23 @@ def test_layout_is_the_documented_one():
     assert struct.unpack_from("<6f", data, 48 + 8 * n) == tuple(pts.reshape(-1))
     assert struct.unpack_from("<Q", data, 48 + 24 * n) == (9,)
 
-    data = wire.encode(wire.Status(seq=4, events=8, stream_s=2.0))
-    assert struct.unpack_from("<QII6Q5d", data, 16)[:4] == (4, 0, 0, 8)
+    data = wire.encode(wire.MapSnapshot(1, 3, ids, pts, conf))
+    assert struct.unpack_from("<QQII2Q", data, 16) == (1, 3, 2, 0, *ids)
+    assert struct.unpack_from("<2f", data, 40 + 20 * n) == tuple(conf)
+
+    K = np.arange(9.0).reshape(3, 3)
+    depth = np.arange(6, dtype=np.float32).reshape(2, 3)
+    data = wire.encode(wire.Keyframe(8, 1.0, T, K, depth, depth + 10))
+    assert struct.unpack_from("<QdII", data, 16) == (8, 1.0, 2, 3)
+    assert struct.unpack_from("<9d", data, 168) == tuple(K.reshape(-1))
+    assert struct.unpack_from("<12f", data, 240) == (*depth.reshape(-1), *(depth + 10).reshape(-1))
+
+    rows = np.arange(16.0).reshape(2, 8)
+    assert struct.unpack_from("<II16d", wire.encode(wire.Trajectory(rows)), 16) == (2, 0, *rows.reshape(-1))
+
+    data = wire.encode(wire.Status(seq=4, state="failed", events=8, stream_s=2.0, extra={"a": 1}))
+    assert struct.unpack_from("<QII6Q5d", data, 16)[:4] == (4, 2, 8, 8)
+    assert struct.unpack_from("<d", data, 80) == (2.0,) and data[120:] == b'{"a": 1}'
 
 
 @pytest.mark.parametrize(
