@@ -207,8 +207,8 @@ class RunListener:
             try:
                 if kind == "sync":
                     done, result, wait_s = item
-                    result["map"] = self._fetch_map(wait_s=wait_s)
-                    result["trajectory"] = self._fetch_trajectory(wait_s=wait_s)
+                    result["map"] = self._fetch("map", wait_s=wait_s)
+                    result["trajectory"] = self._fetch("trajectory", wait_s=wait_s)
                     done.set()
                 else:
                     self._handle(kind, *item)
@@ -231,7 +231,7 @@ class RunListener:
                 self.counts["poses"] += 1
                 self.counts["pose_gaps"] += gap
             if gap or not self._have_trajectory:
-                self._fetch_trajectory(rate_limited=True)
+                self._fetch("trajectory", rate_limited=True)
         elif kind == "keyframe":
             kf = wire.decode(data, key, wire.Keyframe)
             with self._lock:
@@ -253,31 +253,25 @@ class RunListener:
                 self.counts["map_gaps"] += 1
         if outcome is not Applied.GAP:
             return
-        self._fetch_map(rate_limited=True)
+        self._fetch("map", rate_limited=True)
         with self._lock:
             if self.mirror.apply(delta) is Applied.GAP:
                 self.mirror.apply(delta, force=True)  # no usable snapshot: best effort
 
-    def _fetch_map(self, rate_limited: bool = False, wait_s: float = 0.0) -> bool:
-        if not self._may_fetch("map", rate_limited):
+    def _fetch(self, what: str, rate_limited: bool = False, wait_s: float = 0.0) -> bool:
+        """Get the whole ``map`` or ``trajectory`` from the run's queryable and take it in."""
+        if not self._may_fetch(what, rate_limited):
             return False
-        snap = fetch(self._session, self.keys.map, wire.MapSnapshot, self._fetch_timeout, wait_s)
+        key, expect = (self.keys.map, wire.MapSnapshot) if what == "map" else (self.keys.trajectory, wire.Trajectory)
+        msg = fetch(self._session, key, expect, self._fetch_timeout, wait_s)
         with self._lock:
-            self.counts["map_fetches"] += 1
-            if snap is not None:
-                self.mirror.offer(snap)
-        return snap is not None
-
-    def _fetch_trajectory(self, rate_limited: bool = False, wait_s: float = 0.0) -> bool:
-        if not self._may_fetch("trajectory", rate_limited):
-            return False
-        traj = fetch(self._session, self.keys.trajectory, wire.Trajectory, self._fetch_timeout, wait_s)
-        with self._lock:
-            self.counts["trajectory_fetches"] += 1
-            if traj is not None:
-                self._trajectory.update((float(r[0]), r.copy()) for r in traj.rows)
+            self.counts[f"{what}_fetches"] += 1
+            if isinstance(msg, wire.MapSnapshot):
+                self.mirror.offer(msg)
+            elif msg is not None:
+                self._trajectory.update((float(r[0]), r.copy()) for r in msg.rows)
                 self._have_trajectory = True
-        return traj is not None
+        return msg is not None
 
     def _may_fetch(self, what: str, rate_limited: bool) -> bool:
         now = time.monotonic()

@@ -144,6 +144,10 @@ class Status:
     latency_ms_p95: float = math.nan
     extra: dict[str, Any] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        if self.state not in RUN_STATES:
+            raise ValueError(f"status state {self.state!r} is not one of {', '.join(RUN_STATES)}")
+
     @classmethod
     def from_dict(cls, values: dict[str, Any], seq: int = 0) -> "Status":
         """Known keys fill the fixed fields; the rest goes to ``extra``."""

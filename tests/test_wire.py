@@ -194,7 +194,9 @@ def test_bad_values_are_rejected():
         wire.decode(bytes(data))
 
 
-def test_encoder_rejects_wrong_shapes():
+def test_encoder_rejects_wrong_values():
+    with pytest.raises(ValueError, match=r"status state 'paused' is not one of running, finished, failed"):
+        wire.Status.from_dict({"state": "paused"})
     with pytest.raises(ValueError, match=r"T_wc has shape \(3, 3\), expected \(4, 4\)"):
         wire.encode(wire.Pose(1, 0.0, np.eye(3)))
     ids, pts, conf = _map_arrays(3)
