@@ -35,8 +35,9 @@ def key(kf: int) -> int:
 
 
 def _sigmas(s: np.ndarray | float) -> np.ndarray:
-    s = np.broadcast_to(np.asarray(s, dtype=np.float64), (7,)).copy()
-    if not np.all(np.isfinite(s) & (s > 0)):
+    s = np.asarray(s, dtype=np.float64)
+    s = np.full(7, float(s)) if s.ndim == 0 else s.reshape(-1)
+    if s.shape != (7,) or not np.all(np.isfinite(s) & (s > 0)):
         raise ValueError(f"Sim(3) sigmas must be 7 positive numbers, got {s.tolist()}")
     return s
 

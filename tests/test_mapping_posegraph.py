@@ -1,0 +1,135 @@
+"""Sim(3) pose graph: loop closure lowers ATE (evo), wrong loops are rejected, ISAM2 == batch LM."""
+
+import numpy as np
+import pytest
+from evo.core import metrics
+from evo.core.trajectory import PoseTrajectory3D
+
+from event3r_stream.mapping import synthetic as syn
+from event3r_stream.mapping.posegraph import PoseGraph
+from event3r_stream.mapping.sim3 import Sim3
+
+N = 60
+SIGMAS = np.full(7, 0.01)
+
+
+def ate(graph: PoseGraph, T_wc: np.ndarray) -> float:
+    """evo ATE (translation RMSE after Sim(3) alignment) of the graph's keyframes against T_wc."""
+    stamps = np.arange(len(T_wc), dtype=float)
+    ref = PoseTrajectory3D(poses_se3=list(T_wc), timestamps=stamps)
+    est = PoseTrajectory3D(poses_se3=[graph.pose(k).T_wc for k in range(len(T_wc))], timestamps=stamps)
+    est.align(ref, correct_scale=True)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    return float(ape.get_statistic(metrics.StatisticsType.rmse))
+
+
+@pytest.fixture(scope="module")
+def loop():
+    T = syn.loop_trajectory(N)
+    odo = syn.drifting_odometry(T, np.random.default_rng(1), scale_bias=0.003, rot_bias=0.003)
+    return T, odo
+
+
+def odometry_graph(T: np.ndarray, odo: list[Sim3]) -> PoseGraph:
+    g = PoseGraph()
+    for k, S in enumerate(syn.chain(Sim3.from_pose(T[0]), odo)):
+        g.add_keyframe(k, S)
+        if k > 0:
+            g.add_between(k - 1, k, odo[k - 1], SIGMAS)
+        g.update()
+    return g
+
+
+def true_relative(T: np.ndarray, a: int, b: int) -> Sim3:
+    return Sim3.from_pose(T[a]).inverse() @ Sim3.from_pose(T[b])
+
+
+def test_gauge_prior_pins_the_first_keyframe(loop) -> None:
+    T, odo = loop
+    g = odometry_graph(T, odo)
+    g.add_loop(N - 1, 0, true_relative(T, N - 1, 0), SIGMAS)
+    g.update()
+    rot, trans, logs = g.pose(0).distance(Sim3.from_pose(T[0]))
+    assert rot < 1e-3 and trans < 1e-3 and logs < 1e-3
+
+
+def test_loop_closure_lowers_ate(loop) -> None:
+    T, odo = loop
+    g = odometry_graph(T, odo)
+    before = ate(g, T)
+    g.add_loop(N - 1, 0, true_relative(T, N - 1, 0), SIGMAS)
+    g.update()
+    after = ate(g, T)
+    assert before > 0.05
+    assert after < 0.3 * before
+    assert g.reject_inconsistent_loops() == []
+
+
+def test_wrong_loop_closure_is_rejected(loop) -> None:
+    T, odo = loop
+    g = odometry_graph(T, odo)
+    good = g.add_loop(N - 1, 0, true_relative(T, N - 1, 0), SIGMAS)
+    g.update()
+    reference = ate(g, T)
+    # keyframes 45 and 15 are on opposite sides of the loop; claim they coincide
+    wrong = g.add_loop(45, 15, Sim3.identity(), SIGMAS)
+    g.update()
+    assert g.factor_chi2(wrong) > 100 * g.factor_chi2(good)
+    assert g.reject_inconsistent_loops() == [wrong]
+    assert g.factor_ids(loops_only=True) == [good]
+    assert ate(g, T) == pytest.approx(reference, rel=0.05)
+
+
+def test_robust_kernel_down_weights_a_wrong_loop(loop) -> None:
+    T, odo = loop
+    plain, robust = odometry_graph(T, odo), odometry_graph(T, odo)
+    before = ate(plain, T)
+    for g, is_loop in ((plain, False), (robust, True)):
+        g.add_between(45, 15, Sim3.identity(), SIGMAS, loop=is_loop)
+        g.update(extra_iterations=20)
+    assert ate(robust, T) < 0.5 * ate(plain, T)
+    assert ate(plain, T) > 3 * before
+
+
+def test_isam2_equals_batch_levenberg_marquardt(loop) -> None:
+    T, odo = loop
+    g = odometry_graph(T, odo)
+    g.add_loop(N - 1, 0, true_relative(T, N - 1, 0), SIGMAS)
+    g.add_loop(40, 10, true_relative(T, 40, 10), SIGMAS)
+    g.update()
+    batch = g.batch_optimize()
+    for k in range(N):  # the loop is 3 m across: 2 mm is well below the noise of the odometry
+        rot, trans, logs = g.pose(k).distance(batch[k])
+        assert rot < 1e-3 and trans < 2e-3 and logs < 1e-3
+
+
+def test_remove_pending_and_committed_factors(loop) -> None:
+    T, odo = loop
+    g = odometry_graph(T, odo)
+    base = {k: S.matrix() for k, S in g.poses().items()}
+    fid = g.add_loop(45, 15, Sim3.identity(), SIGMAS)
+    g.remove_factor(fid)  # never reached ISAM2
+    g.update()
+    for k in range(N):
+        np.testing.assert_allclose(g.pose(k).matrix(), base[k], atol=1e-6)
+    fid = g.add_loop(45, 15, Sim3.identity(), SIGMAS)
+    g.update()
+    assert not np.allclose(g.pose(45).matrix(), base[45], atol=1e-3)
+    g.remove_factor(fid)
+    for k in range(N):
+        np.testing.assert_allclose(g.pose(k).matrix(), base[k], atol=1e-3)
+    with pytest.raises(ValueError, match="no factor"):
+        g.remove_factor(fid)
+
+
+def test_bad_use_is_reported() -> None:
+    g = PoseGraph()
+    g.add_keyframe(0, Sim3.identity())
+    with pytest.raises(ValueError, match="already"):
+        g.add_keyframe(0, Sim3.identity())
+    with pytest.raises(ValueError, match="not in the pose graph"):
+        g.add_between(0, 1, Sim3.identity(), SIGMAS)
+    g.add_keyframe(1, Sim3.identity())
+    with pytest.raises(ValueError, match="7 positive"):
+        g.add_between(0, 1, Sim3.identity(), np.array([0.1, 0.0]))
