@@ -235,6 +235,23 @@ def relative_sim3(ab: PairOutput, ba: PairOutput, noise: PairNoise = PairNoise()
     return RelativePose(S, sigmas, rot_d, trans_d, scale_d, valid, residual, quality, depth_b)
 
 
+def keyframe_relative(ab: PairOutput, ba: PairOutput, pts_a: np.ndarray | None = None,
+                      pts_b: np.ndarray | None = None, noise: PairNoise = PairNoise()) -> RelativePose:
+    """``relative_sim3`` of a pair, re-expressed between the stored pointmaps of a and/or b.
+
+    Each inference has its own arbitrary scale while a keyframe's pointmap is stored once (its
+    canonical scale): the pair's own pointmap of a (order a,b) and of b (order b,a) are scaled
+    onto the stored ``pts_a`` / ``pts_b`` (same pixels, same frame), so that the result is a
+    measurement between the stored keyframes, as the pose graph needs.
+    """
+    rel = relative_sim3(ab, ba, noise)
+    if pts_a is None and pts_b is None:
+        return rel
+    s_a = 1.0 if pts_a is None else scale_between(ab.pts1, pts_a, (ab.conf1 >= noise.min_conf).astype(float))
+    s_b = 1.0 if pts_b is None else scale_between(ba.pts1, pts_b, (ba.conf1 >= noise.min_conf).astype(float))
+    return rel.rescaled(s_a, s_b)
+
+
 def overlap_fraction(pts_b_in_a: np.ndarray, conf_b: np.ndarray, K_a: np.ndarray, size_a: tuple[int, int],
                      min_conf: float = 1.5) -> float:
     """Share of b's pixels that are confident and whose points land inside a's image, in front.

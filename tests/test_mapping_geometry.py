@@ -132,3 +132,19 @@ def test_overlap_fraction() -> None:
     o_near = geo.overlap_fraction(near.pts2, near.conf2, K, (W, H), min_conf=1.0)
     o_far = geo.overlap_fraction(far.pts2, far.conf2, K, (W, H), min_conf=1.0)
     assert o_near > 0.7 and o_far < 0.1
+
+
+def test_keyframe_relative_measures_between_stored_pointmaps() -> None:
+    K = syn.pinhole(W, H, F)
+    T = syn.loop_trajectory(40)
+    ab, ba = syn.pair_outputs(T[0], T[2], K, W, H, np.random.default_rng(8), scales=(1.3, 0.7))
+    stored_a = 2.0 * syn.room_pointmap(T[0], K, W, H)  # keyframe a was stored at twice world scale
+    stored_b = 0.5 * syn.room_pointmap(T[2], K, W, H)
+    rel = geo.keyframe_relative(ab, ba, stored_a, stored_b)
+    true = Sim3(np.eye(3), np.zeros(3), 2.0) @ Sim3.from_pose(T[0]).inverse() @ Sim3.from_pose(T[2]) \
+        @ Sim3(np.eye(3), np.zeros(3), 1 / 0.5)
+    rot, trans, logs = true.distance(rel.S)
+    assert rot < 3e-3 and trans < 0.02 and logs < 3e-3
+    # on the stored points of b it acts like the truth (within 3 cm at a scale of twice the world)
+    rel_b = rel.S.apply(stored_b.reshape(-1, 3))
+    np.testing.assert_allclose(rel_b, (true.apply(stored_b.reshape(-1, 3))), atol=0.03)
