@@ -1,0 +1,411 @@
+"""Global fused map: keyframe pointmaps in their own frames, fused by voxel hashing in the world.
+
+Two layers:
+
+* keyframes: each keeps its canonical pointmap ``(H, W, 3)`` and confidence ``(H, W)`` in its
+  own frame, with its pose ``S_wk`` (``sim3`` convention). A new prediction of the same keyframe
+  is averaged in, MASt3R-SLAM style: ``X <- (C X + C' X') / (C + C')``, ``C <- C + C'``.
+* the world map: a voxel hash (``voxel_size`` in world units) whose cells hold the
+  confidence-weighted sum of the keyframe points in them; a cell's point is the weighted mean,
+  its confidence the total weight. Pixels below ``min_conf``, flying pixels (a relative depth
+  jump to a neighbour above ``max_depth_jump``) and cells whose total weight is below
+  ``min_weight`` (at export) are rejected.
+
+Sums are additive, so a keyframe's contribution can be taken out exactly: when a pose moves
+(``set_poses``) or a keyframe's pointmap changes, only that keyframe is re-fused (its old
+contribution subtracted, the new one added). The world map's memory is bounded by the occupied
+volume: fusing the same place again only changes weights, emptied cells are freed (their slots
+reused), and the log of removed keys (for deltas) is dropped once the delta consumer has been
+sent it, or after ``tombstone_versions`` versions.
+
+Every change bumps ``version`` and stamps the cells it touched; ``delta(since)`` gives the cells
+added or changed and the cells removed since a version, for publishing (a late joiner takes
+``delta(0)``, or ``points()``). ``to_ply_bytes()`` gives the map as a binary little-endian PLY
+(``x y z confidence``, float32) for the caller to write atomically (``io.files``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .sim3 import Sim3
+
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Voxel size (world units) and the rejection thresholds."""
+
+    voxel_size: float = 0.02
+    min_conf: float = 1.5  # pixels below are not fused
+    max_depth_jump: float | None = 0.1  # relative depth step to a neighbour that marks a flying pixel
+    min_weight: float = 0.0  # cells with less total confidence are not exported
+    move_tolerance: float = 0.1  # re-fuse a keyframe when some point of it moves > this * voxel_size
+    tombstone_versions: int = 100  # removals are remembered this many versions (for deltas)
+
+
+@dataclass(frozen=True)
+class MapDelta:
+    """Changes between version ``since`` and ``version``.
+
+    ``keys`` (k,) int64 identify cells (stable while they exist), with their current ``points``
+    (k, 3) float32 and ``conf`` (k,) float32; ``removed`` (r,) int64 are cells gone since. With
+    ``full`` the receiver must first clear its copy (``since`` predates what is remembered).
+    """
+
+    since: int
+    version: int
+    full: bool
+    keys: np.ndarray
+    points: np.ndarray
+    conf: np.ndarray
+    removed: np.ndarray
+
+
+def voxel_keys(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Packed int64 cell keys of ``points`` (N, 3), and the mask of points inside the key range."""
+    ijk = np.floor(points * (1.0 / voxel_size)).astype(np.int64) + _OFFSET
+    ok = ((ijk >= 0) & (ijk <= _MASK)).all(axis=1)
+    ijk = ijk[ok]
+    return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2], ok
+
+
+def key_centres(keys: np.ndarray, voxel_size: float) -> np.ndarray:
+    """World coordinates of the centres of cells (inverse of ``voxel_keys``)."""
+    ijk = np.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK], axis=1)
+    return ((ijk - _OFFSET) + 0.5) * voxel_size
+
+
+def aggregate(keys: np.ndarray, weights: np.ndarray, points: np.ndarray, signs: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per unique key: ``(keys, sum w, sum w * p (k, 3), count)``, keys sorted.
+
+    With ``signs`` (+1/-1 per point) the count is the signed sum (points taken out count -1).
+    """
+    u, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    w = weights.astype(np.float64)
+    sw = np.bincount(inv, weights=w, minlength=len(u))
+    swx = np.stack([np.bincount(inv, weights=w * points[:, k], minlength=len(u)) for k in range(3)], axis=1)
+    if signs is not None:
+        counts = np.rint(np.bincount(inv, weights=signs, minlength=len(u)))
+    return u, sw, swx, counts.astype(np.int64)
+
+
+def downsample(points: np.ndarray, weights: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean point and total weight per cell of ``voxel_size``: ``(P (k,3) f32, w (k,) f32)``."""
+    keys, ok = voxel_keys(np.asarray(points), voxel_size)
+    _, sw, swx, _ = aggregate(keys, np.asarray(weights)[ok], np.asarray(points)[ok])
+    return (swx / sw[:, None]).astype(np.float32), sw.astype(np.float32)
+
+
+class _VoxelTable:
+    """Live cells in slot arrays (freed slots reused) with a sorted key index, and a removal log."""
+
+    def __init__(self) -> None:
+        self.keys = np.zeros(0, np.int64)
+        self.w = np.zeros(0, np.float64)
+        self.wx = np.zeros((0, 3), np.float64)
+        self.count = np.zeros(0, np.int64)
+        self.version = np.zeros(0, np.int64)
+        self._used = 0  # slots ever handed out (high-water mark)
+        self._free = np.zeros(0, np.int64)
+        self.sorted_keys = np.zeros(0, np.int64)  # live keys in order
+        self.sorted_slots = np.zeros(0, np.int64)  # their slots
+        self._log: list[tuple[int, np.ndarray]] = []  # (version, keys removed then)
+
+    def __len__(self) -> int:
+        return len(self.sorted_keys)
+
+    def nbytes(self) -> int:
+        arrays = (self.keys, self.w, self.wx, self.count, self.version, self._free, self.sorted_keys,
+                  self.sorted_slots)
+        return sum(a.nbytes for a in arrays) + sum(k.nbytes for _, k in self._log)
+
+    def _allocate(self, n: int) -> np.ndarray:
+        reuse = self._free[len(self._free) - min(n, len(self._free)):]
+        self._free = self._free[: len(self._free) - len(reuse)]
+        fresh = n - len(reuse)
+        if self._used + fresh > len(self.keys):
+            cap = len(self.keys)
+            new = max(cap + cap // 4, self._used + fresh, 1024)
+            for name in ("keys", "w", "wx", "count", "version"):
+                old = getattr(self, name)
+                arr = np.zeros((new,) + old.shape[1:], old.dtype)
+                arr[: self._used] = old[: self._used]
+                setattr(self, name, arr)
+        slots = np.concatenate([reuse, np.arange(self._used, self._used + fresh)])
+        self._used += fresh
+        return slots
+
+    def lookup(self, u: np.ndarray) -> np.ndarray:
+        """Slots of sorted unique keys ``u`` (-1 where absent)."""
+        pos = np.searchsorted(self.sorted_keys, u)
+        found = pos < len(self.sorted_keys)
+        found[found] = self.sorted_keys[pos[found]] == u[found]
+        slots = np.full(len(u), -1, np.int64)
+        slots[found] = self.sorted_slots[pos[found]]
+        return slots
+
+    def accumulate(self, keys: np.ndarray, weights: np.ndarray, points: np.ndarray, signs: np.ndarray,
+                   version: int) -> None:
+        """Add points with ``signs`` +1 and take out (exactly as added before) those with -1."""
+        if len(keys) == 0:
+            return
+        u, sw, swx, cnt = aggregate(keys, weights * signs, points, signs)
+        slots = self.lookup(u)
+        new = slots < 0
+        if (cnt[new] < 0).any():
+            raise RuntimeError("fusion map: taking out points that were never added")
+        keep = ~new | (cnt != 0)  # a new cell whose points cancel out is never created
+        u, sw, swx, cnt, slots, new = u[keep], sw[keep], swx[keep], cnt[keep], slots[keep], new[keep]
+        old = slots[~new]
+        self.w[old] += sw[~new]
+        self.wx[old] += swx[~new]
+        self.count[old] += cnt[~new]
+        self.version[old] = version
+        dead = self.count[old] == 0
+        if dead.any():  # free emptied cells first, so that the new ones can reuse their slots
+            gone = u[~new][dead]
+            pos = np.searchsorted(self.sorted_keys, gone)
+            self.sorted_keys = np.delete(self.sorted_keys, pos)
+            self.sorted_slots = np.delete(self.sorted_slots, pos)
+            self._free = np.concatenate([self._free, old[dead]])
+            self._log.append((version, gone))
+        if new.any():
+            fresh = self._allocate(int(new.sum()))
+            self.keys[fresh] = u[new]
+            self.w[fresh] = sw[new]
+            self.wx[fresh] = swx[new]
+            self.count[fresh] = cnt[new]
+            self.version[fresh] = version
+            pos = np.searchsorted(self.sorted_keys, u[new])
+            self.sorted_keys = np.insert(self.sorted_keys, pos, u[new])
+            self.sorted_slots = np.insert(self.sorted_slots, pos, fresh)
+
+    def removed_since(self, since: int) -> np.ndarray:
+        """Keys removed after version ``since`` that are not live now (sorted)."""
+        chunks = [k for v, k in self._log if v > since]
+        if not chunks:
+            return np.zeros(0, np.int64)
+        gone = np.unique(np.concatenate(chunks))
+        return gone[self.lookup(gone) < 0]
+
+    def forget_removals(self, upto: int) -> None:
+        """Drop the removal log up to and including version ``upto``."""
+        self._log = [(v, k) for v, k in self._log if v > upto]
+
+
+@dataclass
+class _Keyframe:
+    pts: np.ndarray  # (H, W, 3) float32, own frame
+    conf: np.ndarray  # (H, W) float32
+    pose: Sim3  # the pose its current contribution was fused with
+
+
+@dataclass
+class FusionMap:
+    """Keyframe pointmaps and the voxel-hashed world map built from them (module docstring)."""
+
+    config: FusionConfig = field(default_factory=FusionConfig)
+
+    def __post_init__(self) -> None:
+        self._table = _VoxelTable()
+        self._keyframes: dict[int, _Keyframe] = {}
+        self.version = 0
+        self._forgotten = 0  # a delta since a version before this is full (removals forgotten)
+
+    # --- keyframes ----------------------------------------------------------------------------
+
+    @property
+    def keyframes(self) -> list[int]:
+        return sorted(self._keyframes)
+
+    def __contains__(self, kf: int) -> bool:
+        return kf in self._keyframes
+
+    def keyframe(self, kf: int) -> tuple[np.ndarray, np.ndarray, Sim3]:
+        """``(pts, conf, pose)`` of a keyframe (its canonical pointmap, own frame; copies)."""
+        k = self._keyframes[kf]
+        return k.pts.copy(), k.conf.copy(), k.pose
+
+    @staticmethod
+    def _checked(pts: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pts = np.asarray(pts, dtype=np.float32)
+        conf = np.asarray(conf, dtype=np.float32)
+        if pts.ndim != 3 or pts.shape[2] != 3 or conf.shape != pts.shape[:2]:
+            raise ValueError(f"fusion map: expected pts (H, W, 3) and conf (H, W), got {pts.shape} and {conf.shape}")
+        return pts, conf
+
+    def add_keyframe(self, kf: int, pts: np.ndarray, conf: np.ndarray, pose: Sim3) -> None:
+        """Store a keyframe's pointmap (own frame) and fuse it with its pose ``S_wk``."""
+        if kf in self._keyframes:
+            raise ValueError(f"keyframe {kf} is already in the map (use update_keyframe or set_poses)")
+        pts, conf = self._checked(pts, conf)
+        k = _Keyframe(pts.copy(), conf.copy(), pose)
+        self._commit([(None, k)])
+        self._keyframes[kf] = k
+
+    def update_keyframe(self, kf: int, pts: np.ndarray, conf: np.ndarray) -> None:
+        """Average a new prediction of a keyframe's pointmap (same pixels, same scale) into it."""
+        old = self._keyframes[kf]
+        pts, conf = self._checked(pts, conf)
+        if pts.shape != old.pts.shape:
+            raise ValueError(f"keyframe {kf}: update of shape {pts.shape}, stored {old.pts.shape}")
+        ok = np.isfinite(pts).all(-1) & np.isfinite(conf) & (conf > 0)
+        c_new = np.where(ok, conf, 0.0).astype(np.float32)
+        total = old.conf + c_new
+        mix = np.divide(c_new, total, out=np.zeros_like(total), where=total > 0)[..., None]
+        new_pts = np.where(ok[..., None], old.pts + mix * (np.nan_to_num(pts) - old.pts), old.pts)
+        new = _Keyframe(new_pts.astype(np.float32), total, old.pose)
+        self._commit([(old, new)])
+        self._keyframes[kf] = new
+
+    def remove_keyframe(self, kf: int) -> None:
+        """Take a keyframe and its contribution out of the map."""
+        self._commit([(self._keyframes.pop(kf), None)])
+
+    def set_poses(self, poses: dict[int, Sim3]) -> list[int]:
+        """New poses (e.g. after a pose-graph update); re-fuses only keyframes that moved.
+
+        A keyframe is re-fused when some point of its bounding box moves by more than
+        ``move_tolerance * voxel_size``. Returns the re-fused keyframes.
+        """
+        tol = self.config.move_tolerance * self.config.voxel_size
+        moved = [kf for kf, S in poses.items()
+                 if kf in self._keyframes and self._displacement(self._keyframes[kf], S) > tol]
+        changes = [(self._keyframes[kf], _Keyframe(self._keyframes[kf].pts, self._keyframes[kf].conf, poses[kf]))
+                   for kf in moved]
+        if changes:
+            self._commit(changes)
+            for kf, (_, new) in zip(moved, changes):
+                self._keyframes[kf] = new
+        return moved
+
+    @staticmethod
+    def _displacement(k: _Keyframe, pose: Sim3) -> float:
+        """Largest displacement of the keyframe's bounding box corners between its and a new pose."""
+        ok = np.isfinite(k.pts).all(-1)
+        if not ok.any():
+            return 0.0
+        lo, hi = k.pts[ok].min(0), k.pts[ok].max(0)
+        corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T.astype(np.float64)
+        return float(np.linalg.norm(pose.apply(corners) - k.pose.apply(corners), axis=1).max())
+
+    # --- fusing -------------------------------------------------------------------------------
+
+    def valid(self, pts: np.ndarray, conf: np.ndarray) -> np.ndarray:
+        """Pixels that are fused: confident, finite, in front, not flying pixels."""
+        z = pts[..., 2]
+        ok = (conf >= self.config.min_conf) & np.isfinite(pts).all(-1) & (z > 0)
+        jump = self.config.max_depth_jump
+        if jump is not None:
+            zp = np.pad(np.where(ok, z, np.nan), 1, mode="edge")
+            centre = zp[1:-1, 1:-1]
+            with np.errstate(invalid="ignore"):
+                for nb in (zp[:-2, 1:-1], zp[2:, 1:-1], zp[1:-1, :-2], zp[1:-1, 2:]):
+                    ok &= ~(np.abs(nb - centre) > jump * centre)
+        return ok
+
+    def _world(self, k: _Keyframe) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The keyframe's fused points in the world: ``(keys, weights, points)``."""
+        ok = self.valid(k.pts, k.conf)
+        pts = k.pose.apply(k.pts[ok].astype(np.float64))
+        keys, inside = voxel_keys(pts, self.config.voxel_size)
+        return keys, k.conf[ok][inside], pts[inside]
+
+    def _commit(self, changes: list[tuple[_Keyframe | None, _Keyframe | None]]) -> None:
+        """One new version: take out the old contributions and add the new ones, in one pass."""
+        parts, signs = [], []
+        for old, new in changes:
+            for k, sign in ((old, -1.0), (new, 1.0)):
+                if k is not None:
+                    parts.append(self._world(k))
+                    signs.append(np.full(len(parts[-1][0]), sign))
+        self.version += 1
+        if parts:
+            keys, w, pts = (np.concatenate(x) for x in zip(*parts))
+            self._table.accumulate(keys, w, pts, np.concatenate(signs), self.version)
+        self._forget(self.version - self.config.tombstone_versions)
+
+    def _forget(self, upto: int) -> None:
+        if upto > self._forgotten:
+            self._table.forget_removals(upto)
+            self._forgotten = upto
+
+    # --- reading ------------------------------------------------------------------------------
+
+    def _cells(self, since: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Exported cells (changed after ``since``): ``(keys, points f32, conf f32)``, sorted by key."""
+        t = self._table
+        slots = t.sorted_slots
+        keep = t.w[slots] >= self.config.min_weight
+        if since is not None:
+            keep &= t.version[slots] > since
+        slots = slots[keep]
+        return t.keys[slots], (t.wx[slots] / t.w[slots, None]).astype(np.float32), t.w[slots].astype(np.float32)
+
+    def points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The fused map: ``(keys (M,) int64, points (M, 3) float32, conf (M,) float32)``."""
+        return self._cells()
+
+    def __len__(self) -> int:
+        return len(self._cells()[0])
+
+    def downsampled(self, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+        """A coarser view for display: ``(points (k, 3) f32, conf (k,) f32)`` on cells of ``voxel_size``."""
+        _, pts, conf = self.points()
+        if len(pts) == 0:
+            return pts, conf
+        return downsample(pts.astype(np.float64), conf, voxel_size)
+
+    def delta(self, since: int) -> MapDelta:
+        """Cells added/changed and removed after version ``since`` (see ``MapDelta``).
+
+        The map serves one delta consumer (the publisher): removals it has been sent are then
+        forgotten, so a later ``delta`` from an older version is ``full``.
+        """
+        full = since < self._forgotten
+        keys, pts, conf = self._cells(None if full else since)
+        t = self._table
+        removed = np.zeros(0, np.int64) if full else t.removed_since(since)
+        # cells below min_weight that changed are gone for the receiver too
+        low = t.sorted_slots[(t.w[t.sorted_slots] < self.config.min_weight) & (t.version[t.sorted_slots] > since)]
+        if len(low) and not full:
+            removed = np.union1d(removed, t.keys[low])
+        out = MapDelta(since, self.version, full, keys, pts, conf, removed)
+        self._forget(self.version)
+        return out
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held: the world map's cells plus the keyframe pointmaps."""
+        return self.map_nbytes + sum(k.pts.nbytes + k.conf.nbytes for k in self._keyframes.values())
+
+    @property
+    def map_nbytes(self) -> int:
+        """Memory of the world map alone (cells, index, removal log)."""
+        return self._table.nbytes()
+
+    def to_ply_bytes(self) -> bytes:
+        """The fused map as binary little-endian PLY: ``x y z confidence`` (float32)."""
+        _, pts, conf = self.points()
+        return ply_bytes(pts, conf)
+
+
+def ply_bytes(points: np.ndarray, conf: np.ndarray) -> bytes:
+    """Binary little-endian PLY of points (N, 3) with a confidence per point (all float32)."""
+    n = len(points)
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment event3r-stream fused map\n"
+        f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property float confidence\nend_header\n"
+    ).encode("ascii")
+    body = np.empty((n, 4), dtype="<f4")
+    body[:, :3] = points
+    body[:, 3] = conf
+    return header + body.tobytes()
