@@ -26,7 +26,7 @@ added or changed and the cells removed since a version, for publishing (a late j
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -69,9 +69,12 @@ class MapDelta:
 
 def voxel_keys(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
     """Packed int64 cell keys of ``points`` (N, 3), and the mask of points inside the key range."""
-    ijk = np.floor(points * (1.0 / voxel_size)).astype(np.int64) + _OFFSET
-    ok = ((ijk >= 0) & (ijk <= _MASK)).all(axis=1)
-    ijk = ijk[ok]
+    ijk = np.floor(points * points.dtype.type(1.0 / voxel_size)).astype(np.int64)
+    ijk += _OFFSET
+    ok = np.ones(len(ijk), bool)
+    if len(ijk) and (ijk.min() < 0 or ijk.max() > _MASK):  # rare: points beyond +-2^20 voxels
+        ok = ((ijk >= 0) & (ijk <= _MASK)).all(axis=1)
+        ijk = ijk[ok]
     return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2], ok
 
 
@@ -81,50 +84,127 @@ def key_centres(keys: np.ndarray, voxel_size: float) -> np.ndarray:
     return ((ijk - _OFFSET) + 0.5) * voxel_size
 
 
-def aggregate(keys: np.ndarray, weights: np.ndarray, points: np.ndarray, signs: np.ndarray | None = None
+def aggregate(keys: np.ndarray, weights: np.ndarray, points: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per unique key: ``(keys, sum w, sum w * p (k, 3), count)``, keys sorted.
-
-    With ``signs`` (+1/-1 per point) the count is the signed sum (points taken out count -1).
-    """
+    """Per unique key: ``(keys, sum w, sum w * p (3, k), count)``, keys sorted."""
     u, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
     w = weights.astype(np.float64)
-    sw = np.bincount(inv, weights=w, minlength=len(u))
-    swx = np.stack([np.bincount(inv, weights=w * points[:, k], minlength=len(u)) for k in range(3)], axis=1)
-    if signs is not None:
-        counts = np.rint(np.bincount(inv, weights=signs, minlength=len(u)))
-    return u, sw, swx, counts.astype(np.int64)
+    sw = np.bincount(inv, w, len(u))
+    swx = np.stack([np.bincount(inv, w * points[:, j], len(u)) for j in range(3)])
+    return u, sw, swx, counts
 
 
 def downsample(points: np.ndarray, weights: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
     """Weighted mean point and total weight per cell of ``voxel_size``: ``(P (k,3) f32, w (k,) f32)``."""
-    keys, ok = voxel_keys(np.asarray(points), voxel_size)
-    _, sw, swx, _ = aggregate(keys, np.asarray(weights)[ok], np.asarray(points)[ok])
-    return (swx / sw[:, None]).astype(np.float32), sw.astype(np.float32)
+    points = np.asarray(points)
+    keys, ok = voxel_keys(points, voxel_size)
+    _, sw, swx, _ = aggregate(keys, np.asarray(weights)[ok], points[ok])
+    return (swx / sw).T.astype(np.float32), sw.astype(np.float32)
+
+
+_EMPTY, _DELETED = -1, -2
+_MUL1, _MUL2 = np.uint64(0x9E3779B97F4A7C15), np.uint64(0xC2B2AE3D27D4EB4F)
+
+
+class _KeyIndex:
+    """Open-addressing hash from cell key to slot: double hashing, vectorized probe rounds.
+
+    Load (live + deleted) stays <= 1/2, so a probe sequence is short and each round handles all
+    keys still searching at once.
+    """
+
+    def __init__(self, capacity: int = 1 << 12) -> None:
+        self._alloc(capacity)
+
+    def _alloc(self, capacity: int) -> None:
+        self.bits = int(capacity).bit_length() - 1
+        self.keys = np.full(1 << self.bits, _EMPTY, np.int64)
+        self.slots = np.zeros(1 << self.bits, np.int32)
+        self.live = 0
+        self.deleted = 0
+
+    @property
+    def nbytes(self) -> int:
+        return self.keys.nbytes + self.slots.nbytes
+
+    def _probe(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """First position and (odd) step of each key's probe sequence."""
+        u = keys.view(np.uint64)
+        shift = np.uint64(64 - self.bits)
+        return (u * _MUL1 >> shift).astype(np.int64), ((u * _MUL2 >> shift) | np.uint64(1)).astype(np.int64)
+
+    def find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(slots, positions)`` of ``keys`` (-1 where absent)."""
+        mask = len(self.keys) - 1
+        pos, step = self._probe(keys)
+        slots = np.full(len(keys), -1, np.int64)
+        at = np.full(len(keys), -1, np.int64)
+        active = np.arange(len(keys))
+        while active.size:
+            p = pos[active]
+            hk = self.keys[p]
+            hit = hk == keys[active]
+            slots[active[hit]] = self.slots[p[hit]]
+            at[active[hit]] = p[hit]
+            active = active[~(hit | (hk == _EMPTY))]
+            pos[active] = (pos[active] + step[active]) & mask
+        return slots, at
+
+    def insert(self, keys: np.ndarray, slots: np.ndarray) -> None:
+        """Add distinct keys that are not in the index yet."""
+        if 2 * (self.live + self.deleted + len(keys)) > len(self.keys):
+            self._rehash(self.live + len(keys))
+        mask = len(self.keys) - 1
+        pos, step = self._probe(keys)
+        active = np.arange(len(keys))
+        while active.size:
+            p = pos[active]
+            hk = self.keys[p]
+            free = (hk == _EMPTY) | (hk == _DELETED)
+            # keys reaching the same free position all write it; the one that stuck wins it
+            self.keys[p[free]] = keys[active[free]]
+            won = free & (self.keys[p] == keys[active])
+            self.deleted -= int((hk[won] == _DELETED).sum())
+            self.slots[p[won]] = slots[active[won]]
+            active = active[~won]
+            pos[active] = (pos[active] + step[active]) & mask
+        self.live += len(keys)
+
+    def remove(self, positions: np.ndarray) -> None:
+        self.keys[positions] = _DELETED
+        self.live -= len(positions)
+        self.deleted += len(positions)
+
+    def _rehash(self, needed: int) -> None:
+        keep = self.keys >= 0
+        keys, slots = self.keys[keep], self.slots[keep]
+        self._alloc(max(1 << 12, 1 << (2 * max(needed, 1) - 1).bit_length()))
+        self.insert(keys, slots.astype(np.int64))
 
 
 class _VoxelTable:
-    """Live cells in slot arrays (freed slots reused) with a sorted key index, and a removal log."""
+    """Cells in slot arrays (freed slots reused), a hash index, and a log of removed keys."""
 
     def __init__(self) -> None:
         self.keys = np.zeros(0, np.int64)
         self.w = np.zeros(0, np.float64)
-        self.wx = np.zeros((0, 3), np.float64)
-        self.count = np.zeros(0, np.int64)
+        self.wx = np.zeros((3, 0), np.float64)
+        self.count = np.zeros(0, np.int32)
         self.version = np.zeros(0, np.int64)
         self._used = 0  # slots ever handed out (high-water mark)
         self._free = np.zeros(0, np.int64)
-        self.sorted_keys = np.zeros(0, np.int64)  # live keys in order
-        self.sorted_slots = np.zeros(0, np.int64)  # their slots
+        self.index = _KeyIndex()
         self._log: list[tuple[int, np.ndarray]] = []  # (version, keys removed then)
 
     def __len__(self) -> int:
-        return len(self.sorted_keys)
+        return self.index.live
 
     def nbytes(self) -> int:
-        arrays = (self.keys, self.w, self.wx, self.count, self.version, self._free, self.sorted_keys,
-                  self.sorted_slots)
-        return sum(a.nbytes for a in arrays) + sum(k.nbytes for _, k in self._log)
+        arrays = (self.keys, self.w, self.wx, self.count, self.version, self._free)
+        return sum(a.nbytes for a in arrays) + self.index.nbytes + sum(k.nbytes for _, k in self._log)
+
+    def live_slots(self) -> np.ndarray:
+        return np.flatnonzero(self.count[: self._used] > 0)
 
     def _allocate(self, n: int) -> np.ndarray:
         reuse = self._free[len(self._free) - min(n, len(self._free)):]
@@ -133,59 +213,48 @@ class _VoxelTable:
         if self._used + fresh > len(self.keys):
             cap = len(self.keys)
             new = max(cap + cap // 4, self._used + fresh, 1024)
-            for name in ("keys", "w", "wx", "count", "version"):
+            for name in ("keys", "w", "count", "version"):
                 old = getattr(self, name)
-                arr = np.zeros((new,) + old.shape[1:], old.dtype)
+                arr = np.zeros(new, old.dtype)
                 arr[: self._used] = old[: self._used]
                 setattr(self, name, arr)
+            wx = np.zeros((3, new), np.float64)
+            wx[:, : self._used] = self.wx[:, : self._used]
+            self.wx = wx
         slots = np.concatenate([reuse, np.arange(self._used, self._used + fresh)])
         self._used += fresh
         return slots
 
-    def lookup(self, u: np.ndarray) -> np.ndarray:
-        """Slots of sorted unique keys ``u`` (-1 where absent)."""
-        pos = np.searchsorted(self.sorted_keys, u)
-        found = pos < len(self.sorted_keys)
-        found[found] = self.sorted_keys[pos[found]] == u[found]
-        slots = np.full(len(u), -1, np.int64)
-        slots[found] = self.sorted_slots[pos[found]]
-        return slots
-
-    def accumulate(self, keys: np.ndarray, weights: np.ndarray, points: np.ndarray, signs: np.ndarray,
+    def accumulate(self, keys: np.ndarray, weights: np.ndarray, points: np.ndarray, sign: int,
                    version: int) -> None:
-        """Add points with ``signs`` +1 and take out (exactly as added before) those with -1."""
+        """Add points (``sign=+1``) or take out (``-1``) points exactly as they were added."""
         if len(keys) == 0:
             return
-        u, sw, swx, cnt = aggregate(keys, weights * signs, points, signs)
-        slots = self.lookup(u)
-        new = slots < 0
-        if (cnt[new] < 0).any():
-            raise RuntimeError("fusion map: taking out points that were never added")
-        keep = ~new | (cnt != 0)  # a new cell whose points cancel out is never created
-        u, sw, swx, cnt, slots, new = u[keep], sw[keep], swx[keep], cnt[keep], slots[keep], new[keep]
-        old = slots[~new]
-        self.w[old] += sw[~new]
-        self.wx[old] += swx[~new]
-        self.count[old] += cnt[~new]
-        self.version[old] = version
-        dead = self.count[old] == 0
-        if dead.any():  # free emptied cells first, so that the new ones can reuse their slots
-            gone = u[~new][dead]
-            pos = np.searchsorted(self.sorted_keys, gone)
-            self.sorted_keys = np.delete(self.sorted_keys, pos)
-            self.sorted_slots = np.delete(self.sorted_slots, pos)
-            self._free = np.concatenate([self._free, old[dead]])
+        u, sw, swx, cnt = aggregate(keys, weights, points)
+        slots, _ = self.index.find(u)
+        missing = slots < 0
+        if missing.any():
+            if sign < 0:
+                raise RuntimeError("fusion map: taking out points that were never added")
+            fresh = self._allocate(int(missing.sum()))
+            self.keys[fresh] = u[missing]
+            self.w[fresh] = 0.0
+            self.wx[:, fresh] = 0.0
+            self.count[fresh] = 0
+            self.index.insert(u[missing], fresh)
+            slots[missing] = fresh
+        self.w[slots] += sign * sw
+        self.wx[:, slots] += sign * swx
+        self.count[slots] += sign * cnt.astype(np.int32)
+        self.version[slots] = version
+        if sign > 0:
+            return
+        dead = slots[self.count[slots] == 0]
+        if len(dead):  # emptied cells: freed (zeroed when handed out again)
+            gone = self.keys[dead]
+            self.index.remove(self.index.find(gone)[1])
+            self._free = np.concatenate([self._free, dead])
             self._log.append((version, gone))
-        if new.any():
-            fresh = self._allocate(int(new.sum()))
-            self.keys[fresh] = u[new]
-            self.w[fresh] = sw[new]
-            self.wx[fresh] = swx[new]
-            self.count[fresh] = cnt[new]
-            self.version[fresh] = version
-            pos = np.searchsorted(self.sorted_keys, u[new])
-            self.sorted_keys = np.insert(self.sorted_keys, pos, u[new])
-            self.sorted_slots = np.insert(self.sorted_slots, pos, fresh)
 
     def removed_since(self, since: int) -> np.ndarray:
         """Keys removed after version ``since`` that are not live now (sorted)."""
@@ -193,7 +262,7 @@ class _VoxelTable:
         if not chunks:
             return np.zeros(0, np.int64)
         gone = np.unique(np.concatenate(chunks))
-        return gone[self.lookup(gone) < 0]
+        return gone[self.index.find(gone)[0] < 0]
 
     def forget_removals(self, upto: int) -> None:
         """Drop the removal log up to and including version ``upto``."""
@@ -205,6 +274,7 @@ class _Keyframe:
     pts: np.ndarray  # (H, W, 3) float32, own frame
     conf: np.ndarray  # (H, W) float32
     pose: Sim3  # the pose its current contribution was fused with
+    fused: np.ndarray  # flat indices of the pixels that are fused (FusionMap.valid)
 
 
 @dataclass
@@ -246,7 +316,7 @@ class FusionMap:
         if kf in self._keyframes:
             raise ValueError(f"keyframe {kf} is already in the map (use update_keyframe or set_poses)")
         pts, conf = self._checked(pts, conf)
-        k = _Keyframe(pts.copy(), conf.copy(), pose)
+        k = self._keyframe(pts.copy(), conf.copy(), pose)
         self._commit([(None, k)])
         self._keyframes[kf] = k
 
@@ -261,7 +331,7 @@ class FusionMap:
         total = old.conf + c_new
         mix = np.divide(c_new, total, out=np.zeros_like(total), where=total > 0)[..., None]
         new_pts = np.where(ok[..., None], old.pts + mix * (np.nan_to_num(pts) - old.pts), old.pts)
-        new = _Keyframe(new_pts.astype(np.float32), total, old.pose)
+        new = self._keyframe(new_pts.astype(np.float32), total, old.pose)
         self._commit([(old, new)])
         self._keyframes[kf] = new
 
@@ -278,8 +348,7 @@ class FusionMap:
         tol = self.config.move_tolerance * self.config.voxel_size
         moved = [kf for kf, S in poses.items()
                  if kf in self._keyframes and self._displacement(self._keyframes[kf], S) > tol]
-        changes = [(self._keyframes[kf], _Keyframe(self._keyframes[kf].pts, self._keyframes[kf].conf, poses[kf]))
-                   for kf in moved]
+        changes = [(self._keyframes[kf], replace(self._keyframes[kf], pose=poses[kf])) for kf in moved]
         if changes:
             self._commit(changes)
             for kf, (_, new) in zip(moved, changes):
@@ -311,25 +380,26 @@ class FusionMap:
                     ok &= ~(np.abs(nb - centre) > jump * centre)
         return ok
 
+    def _keyframe(self, pts: np.ndarray, conf: np.ndarray, pose: Sim3) -> _Keyframe:
+        return _Keyframe(pts, conf, pose, np.flatnonzero(self.valid(pts, conf)))
+
     def _world(self, k: _Keyframe) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The keyframe's fused points in the world: ``(keys, weights, points)``."""
-        ok = self.valid(k.pts, k.conf)
-        pts = k.pose.apply(k.pts[ok].astype(np.float64))
+        pts = k.pose.apply(np.take(k.pts.reshape(-1, 3), k.fused, axis=0))  # float32, deterministic
+        conf = np.take(k.conf.reshape(-1), k.fused)
         keys, inside = voxel_keys(pts, self.config.voxel_size)
-        return keys, k.conf[ok][inside], pts[inside]
+        if not inside.all():
+            pts, conf = pts[inside], conf[inside]
+        return keys, conf, pts
 
     def _commit(self, changes: list[tuple[_Keyframe | None, _Keyframe | None]]) -> None:
-        """One new version: take out the old contributions and add the new ones, in one pass."""
-        parts, signs = [], []
-        for old, new in changes:
-            for k, sign in ((old, -1.0), (new, 1.0)):
-                if k is not None:
-                    parts.append(self._world(k))
-                    signs.append(np.full(len(parts[-1][0]), sign))
+        """One new version: take out all old contributions (freeing emptied cells), then add the new."""
         self.version += 1
-        if parts:
-            keys, w, pts = (np.concatenate(x) for x in zip(*parts))
-            self._table.accumulate(keys, w, pts, np.concatenate(signs), self.version)
+        for sign, ks in ((-1, [old for old, _ in changes]), (1, [new for _, new in changes])):
+            parts = [self._world(k) for k in ks if k is not None]
+            if parts:
+                keys, w, pts = (np.concatenate(x) for x in zip(*parts))
+                self._table.accumulate(keys, w, pts, sign, self.version)
         self._forget(self.version - self.config.tombstone_versions)
 
     def _forget(self, upto: int) -> None:
@@ -342,12 +412,12 @@ class FusionMap:
     def _cells(self, since: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Exported cells (changed after ``since``): ``(keys, points f32, conf f32)``, sorted by key."""
         t = self._table
-        slots = t.sorted_slots
+        slots = t.live_slots()
         keep = t.w[slots] >= self.config.min_weight
         if since is not None:
             keep &= t.version[slots] > since
         slots = slots[keep]
-        return t.keys[slots], (t.wx[slots] / t.w[slots, None]).astype(np.float32), t.w[slots].astype(np.float32)
+        return t.keys[slots], (t.wx[:, slots] / t.w[slots]).T.astype(np.float32), t.w[slots].astype(np.float32)
 
     def points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The fused map: ``(keys (M,) int64, points (M, 3) float32, conf (M,) float32)``."""
@@ -374,7 +444,8 @@ class FusionMap:
         t = self._table
         removed = np.zeros(0, np.int64) if full else t.removed_since(since)
         # cells below min_weight that changed are gone for the receiver too
-        low = t.sorted_slots[(t.w[t.sorted_slots] < self.config.min_weight) & (t.version[t.sorted_slots] > since)]
+        live = t.live_slots()
+        low = live[(t.w[live] < self.config.min_weight) & (t.version[live] > since)]
         if len(low) and not full:
             removed = np.union1d(removed, t.keys[low])
         out = MapDelta(since, self.version, full, keys, pts, conf, removed)
@@ -384,7 +455,7 @@ class FusionMap:
     @property
     def nbytes(self) -> int:
         """Memory held: the world map's cells plus the keyframe pointmaps."""
-        return self.map_nbytes + sum(k.pts.nbytes + k.conf.nbytes for k in self._keyframes.values())
+        return self.map_nbytes + sum(k.pts.nbytes + k.conf.nbytes + k.fused.nbytes for k in self._keyframes.values())
 
     @property
     def map_nbytes(self) -> int:

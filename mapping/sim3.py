@@ -97,7 +97,9 @@ class Sim3:
     def apply(self, p: np.ndarray) -> np.ndarray:
         """Transform points ``(..., 3)``."""
         p = np.asarray(p)
-        return p @ (self.s * self.R).T.astype(p.dtype, copy=False) + self.t.astype(p.dtype, copy=False)
+        # a C-contiguous right operand: OpenBLAS takes a much slower path for a transposed view
+        M = np.ascontiguousarray((self.s * self.R).T, dtype=p.dtype)
+        return p @ M + self.t.astype(p.dtype, copy=False)
 
     def inverse(self) -> "Sim3":
         Rt = self.R.T
