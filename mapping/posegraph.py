@@ -82,24 +82,28 @@ class PoseGraph:
         self._pending_loop = False
         self._factors: dict[int, _Factor] = {}
         self._prior: tuple[int, Sim3] | None = None
-        self._estimate: dict[int, Sim3] = {}
+        self._nodes: set[int] = set()
+        self._pending_nodes: dict[int, Sim3] = {}  # initial guesses not in ISAM2 yet
+        self._pending_touched: set[int] = set()
         self._next_id = 0
 
     # --- building -----------------------------------------------------------------------------
 
     @property
     def keyframes(self) -> list[int]:
-        return sorted(self._estimate)
+        return sorted(self._nodes)
 
     def __contains__(self, kf: int) -> bool:
-        return kf in self._estimate
+        return kf in self._nodes
 
     def add_keyframe(self, kf: int, initial: Sim3) -> None:
         """A new node with its initial ``S_wk``; the first node gets the gauge prior there."""
-        if kf in self._estimate:
+        if kf in self._nodes:
             raise ValueError(f"keyframe {kf} is already in the pose graph")
         self._pending_values.insert(key(kf), initial.to_gtsam())
-        self._estimate[kf] = initial
+        self._nodes.add(kf)
+        self._pending_nodes[kf] = initial
+        self._pending_touched.add(kf)
         if self._prior is None:
             self._prior = (kf, initial)
             noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(self.config.prior_sigmas))
@@ -110,7 +114,7 @@ class PoseGraph:
                     loop: bool = False) -> int:
         """A relative measurement ``S_ab``; returns the factor id. Sigmas default to the measurement's."""
         for kf in (a, b):
-            if kf not in self._estimate:
+            if kf not in self._nodes:
                 raise ValueError(f"keyframe {kf} is not in the pose graph (add_keyframe first)")
         if isinstance(measured, RelativePose):
             sigmas = measured.sigmas if sigmas is None else sigmas
@@ -124,6 +128,7 @@ class PoseGraph:
         self._pending_graph.add(self._gtsam_factor(f))
         self._pending_ids.append(fid)
         self._pending_loop |= loop
+        self._pending_touched.update((a, b))
         return fid
 
     def add_loop(self, a: int, b: int, measured: Sim3 | RelativePose, sigmas: np.ndarray | None = None) -> int:
@@ -145,11 +150,13 @@ class PoseGraph:
 
     # --- optimizing ---------------------------------------------------------------------------
 
-    def update(self, extra_iterations: int | None = None) -> None:
-        """Push pending nodes and factors into ISAM2 and refresh the estimate.
+    def update(self, extra_iterations: int | None = None) -> list[int]:
+        """Push pending nodes and factors into ISAM2; returns the keyframes whose pose may have moved.
 
         After a loop closure (or with ``extra_iterations``) a few more ISAM2 steps bring the
-        estimate to the batch optimum.
+        estimate to the batch optimum and every keyframe counts as moved; otherwise the moved ones
+        are those of the new factors (ISAM2 moves older keyframes only by tiny amounts then; call
+        ``poses()`` for all of them).
         """
         result = self._isam.update(self._pending_graph, self._pending_values)
         for fid, idx in zip(self._pending_ids, result.getNewFactorsIndices()):
@@ -157,35 +164,38 @@ class PoseGraph:
                 self._factors[fid].isam_index = int(idx)
         n_extra = self.config.loop_iterations if self._pending_loop else 0
         n_extra = n_extra if extra_iterations is None else extra_iterations
+        touched = self._nodes if n_extra else self._pending_touched
+        moved = sorted(touched)
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         self._pending_ids = []
         self._pending_loop = False
+        self._pending_nodes = {}
+        self._pending_touched = set()
         self._iterate(n_extra)
+        return moved
 
     def _iterate(self, n: int) -> None:
-        """Up to ``n`` extra ISAM2 steps, stopping once no variable relinearizes; then refresh."""
+        """Up to ``n`` extra ISAM2 steps, stopping once no variable relinearizes."""
         for _ in range(n):
             if self._isam.update().getVariablesRelinearized() == 0:
                 break
-        self._refresh()
 
-    def _refresh(self) -> None:
-        values = self._isam.calculateEstimate()
-        for kf in self._estimate:
-            if values.exists(key(kf)):
-                self._estimate[kf] = Sim3.from_gtsam(values.atSimilarity3(key(kf)))
+    def remove_factor(self, fid: int, extra_iterations: int | None = None) -> list[int]:
+        """Drop a factor found wrong (e.g. a false loop closure) and re-optimize.
 
-    def remove_factor(self, fid: int, extra_iterations: int | None = None) -> None:
-        """Drop a factor found wrong (e.g. a false loop closure) and re-optimize."""
+        Returns the keyframes whose pose may have moved (all of them, or none for a factor that
+        had not reached ISAM2 yet).
+        """
         f = self._factors.pop(fid, None)
         if f is None:
             raise ValueError(f"no factor with id {fid} in the pose graph")
         if f.isam_index < 0:  # still pending: rebuild the pending graph without it
             self._drop_pending(fid)
-            return
+            return []
         self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [f.isam_index])
         self._iterate(self.config.loop_iterations if extra_iterations is None else extra_iterations)
+        return sorted(self._nodes)
 
     def _drop_pending(self, fid: int) -> None:
         graph = gtsam.NonlinearFactorGraph()
@@ -200,10 +210,21 @@ class PoseGraph:
 
     def pose(self, kf: int) -> Sim3:
         """The current ``S_wk`` (the initial guess until the next ``update``)."""
-        return self._estimate[kf]
+        if kf in self._pending_nodes:
+            return self._pending_nodes[kf]
+        if kf not in self._nodes:
+            raise KeyError(f"keyframe {kf} is not in the pose graph")
+        return Sim3.from_gtsam(self._isam.calculateEstimateSimilarity3(key(kf)))
 
     def poses(self) -> dict[int, Sim3]:
-        return dict(self._estimate)
+        """Every keyframe's current ``S_wk`` (one full ISAM2 estimate)."""
+        out = dict(self._pending_nodes)
+        if len(out) < len(self._nodes):
+            values = self._isam.calculateEstimate()
+            for kf in self._nodes:
+                if kf not in out:
+                    out[kf] = Sim3.from_gtsam(values.atSimilarity3(key(kf)))
+        return out
 
     def factor_ids(self, loops_only: bool = False) -> list[int]:
         return [fid for fid, f in self._factors.items() if f.loop or not loops_only]
@@ -216,7 +237,7 @@ class PoseGraph:
     def factor_chi2(self, fid: int, poses: dict[int, Sim3] | None = None) -> float:
         """Squared Mahalanobis error of a factor (Gaussian, without the robust kernel)."""
         f = self._factors[fid]
-        poses = self._estimate if poses is None else poses
+        poses = {kf: self.pose(kf) for kf in (f.a, f.b)} if poses is None else poses
         values = gtsam.Values()
         values.insert(key(f.a), poses[f.a].to_gtsam())
         if f.b != f.a:
@@ -250,11 +271,11 @@ class PoseGraph:
         for f in self._factors.values():
             graph.add(self._gtsam_factor(f))
         values = gtsam.Values()
-        for kf, S in self._estimate.items():
+        for kf, S in self.poses().items():
             values.insert(key(kf), S.to_gtsam())
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iterations)
         params.setRelativeErrorTol(1e-10)
         params.setAbsoluteErrorTol(1e-12)
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        return {kf: Sim3.from_gtsam(result.atSimilarity3(key(kf))) for kf in self._estimate}
+        return {kf: Sim3.from_gtsam(result.atSimilarity3(key(kf))) for kf in self._nodes}

@@ -133,3 +133,17 @@ def test_bad_use_is_reported() -> None:
     g.add_keyframe(1, Sim3.identity())
     with pytest.raises(ValueError, match="7 positive"):
         g.add_between(0, 1, Sim3.identity(), np.array([0.1, 0.0]))
+
+
+def test_update_reports_the_keyframes_that_moved(loop) -> None:
+    T, odo = loop
+    g = odometry_graph(T, odo)
+    g.add_keyframe(N, g.pose(N - 1) @ odo[-1])
+    g.add_between(N - 1, N, odo[-1], SIGMAS)
+    g.add_between(N - 2, N, odo[-2] @ odo[-1], SIGMAS)
+    assert g.update() == [N - 2, N - 1, N]
+    g.add_loop(N, 1, true_relative(T, N - 1, 0), SIGMAS)
+    before = g.poses()
+    assert g.update() == list(range(N + 1))  # a loop closure may move every keyframe
+    after = g.poses()
+    assert max(before[k].distance(after[k])[1] for k in range(N)) > 0.01
