@@ -151,7 +151,7 @@ def main() -> None:
     args = ap.parse_args()
     sizes = sorted(int(s) for s in args.keyframes.split(","))
 
-    print(f"ISAM2 (Similarity3 nodes, 3 covisibility edges each, a loop closure every 50 keyframes)")
+    print("ISAM2 (Similarity3 nodes, 3 covisibility edges each, a loop closure every 50 keyframes)")
     times = isam2_update_times(sizes)
     base = times[sizes[0]][1]
     for n, (wall, cpu) in times.items():

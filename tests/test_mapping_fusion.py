@@ -166,7 +166,10 @@ def test_outliers_and_low_confidence_are_rejected() -> None:
     fmap.add_keyframe(0, pts, conf, Sim3.from_pose(T[0]))
     _, fused, _ = fmap.points()
     world = Sim3.from_pose(T[0]).apply(pts.astype(np.float64))
-    nearest = lambda p: np.min(np.linalg.norm(fused - p, axis=1))  # noqa: E731
+
+    def nearest(p: np.ndarray) -> float:
+        return float(np.min(np.linalg.norm(fused - p, axis=1)))
+
     assert nearest(world[20, 20]) > 0.1
     assert all(nearest(world[r, c]) > VOXEL for r, c in ((0, 5), (2, 30), (4, 17)))
     assert nearest(world[25, 10]) < VOXEL

@@ -1,6 +1,5 @@
 """Pointmap geometry: Sim3 convention, Umeyama, focal estimation, pair -> relative Sim(3)."""
 
-import gtsam
 import numpy as np
 import pytest
 

@@ -1,7 +1,6 @@
 """The per-window loop of ``event3r_stream.mapping``'s docstring, on a simulated camera circling a room."""
 
 import numpy as np
-import pytest
 from evo.core import metrics
 from evo.core.trajectory import PoseTrajectory3D
 
@@ -30,7 +29,6 @@ def ate(est: list[np.ndarray], ref: list[np.ndarray]) -> float:
     return float(ape.get_statistic(metrics.StatisticsType.rmse))
 
 
-@pytest.mark.slow
 def test_streaming_loop_tracks_closes_the_loop_and_fuses() -> None:
     rng = np.random.default_rng(0)
 
