@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import numba
 import numpy as np
 
 from .sim3 import Sim3
@@ -103,108 +104,169 @@ def downsample(points: np.ndarray, weights: np.ndarray, voxel_size: float) -> tu
 
 
 _EMPTY, _DELETED = -1, -2
-_MUL1, _MUL2 = np.uint64(0x9E3779B97F4A7C15), np.uint64(0xC2B2AE3D27D4EB4F)
+_MUL = np.uint64(0x9E3779B97F4A7C15)
 
 
-class _KeyIndex:
-    """Open-addressing hash from cell key to slot: double hashing, vectorized probe rounds.
+@numba.njit(cache=True, nogil=True)
+def _home(key, size):  # pragma: no cover - compiled
+    """Multiplicative hash mapped onto [0, size) (Lemire's multiply-shift range reduction)."""
+    h = (np.uint64(key) * _MUL) >> np.uint64(32)
+    return np.int64((h * np.uint64(size)) >> np.uint64(32))
 
-    Load (live + deleted) stays <= 1/2, so a probe sequence is short and each round handles all
-    keys still searching at once.
+
+@numba.njit(cache=True, nogil=True)
+def _find(hkeys, hslots, keys, slots, positions):  # pragma: no cover - compiled
+    """Slot and hash position of each key (-1 where absent); linear probing."""
+    size = hkeys.shape[0]
+    for i in range(keys.shape[0]):
+        key = keys[i]
+        p = _home(key, size)
+        slots[i] = -1
+        positions[i] = -1
+        while True:
+            hk = hkeys[p]
+            if hk == key:
+                slots[i] = hslots[p]
+                positions[i] = p
+                break
+            if hk == _EMPTY:
+                break
+            p = p + 1 if p + 1 < size else 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _find_or_reserve(hkeys, hslots, keys, start, limit, slots, new_keys, new_positions):  # pragma: no cover
+    """Slots of ``keys[start:]``; an absent key is entered with a placeholder ``-(n+1)`` (n-th new).
+
+    Stops before the ``limit``-th new key. Returns ``(keys done, new keys, tombstones reused)``;
+    the caller turns placeholders into slots.
     """
+    size = hkeys.shape[0]
+    n_new = 0
+    reused = 0
+    for i in range(start, keys.shape[0]):
+        key = keys[i]
+        p = _home(key, size)
+        tomb = -1
+        while True:
+            hk = hkeys[p]
+            if hk == key:
+                slots[i] = hslots[p]
+                break
+            if hk == _DELETED and tomb < 0:
+                tomb = p
+            if hk == _EMPTY:
+                if n_new == limit:
+                    return i, n_new, reused
+                if tomb >= 0:
+                    p = tomb
+                    reused += 1
+                hkeys[p] = key
+                hslots[p] = -(n_new + 1)
+                new_keys[n_new] = key
+                new_positions[n_new] = p
+                slots[i] = -(n_new + 1)
+                n_new += 1
+                break
+            p = p + 1 if p + 1 < size else 0
+    return keys.shape[0], n_new, reused
 
-    def __init__(self, capacity: int = 1 << 12) -> None:
-        self._alloc(capacity)
 
-    def _alloc(self, capacity: int) -> None:
-        self.bits = int(capacity).bit_length() - 1
-        self.keys = np.full(1 << self.bits, _EMPTY, np.int64)
-        self.slots = np.zeros(1 << self.bits, np.int32)
-        self.live = 0
-        self.deleted = 0
-
-    @property
-    def nbytes(self) -> int:
-        return self.keys.nbytes + self.slots.nbytes
-
-    def _probe(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """First position and (odd) step of each key's probe sequence."""
-        u = keys.view(np.uint64)
-        shift = np.uint64(64 - self.bits)
-        return (u * _MUL1 >> shift).astype(np.int64), ((u * _MUL2 >> shift) | np.uint64(1)).astype(np.int64)
-
-    def find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(slots, positions)`` of ``keys`` (-1 where absent)."""
-        mask = len(self.keys) - 1
-        pos, step = self._probe(keys)
-        slots = np.full(len(keys), -1, np.int64)
-        at = np.full(len(keys), -1, np.int64)
-        active = np.arange(len(keys))
-        while active.size:
-            p = pos[active]
-            hk = self.keys[p]
-            hit = hk == keys[active]
-            slots[active[hit]] = self.slots[p[hit]]
-            at[active[hit]] = p[hit]
-            active = active[~(hit | (hk == _EMPTY))]
-            pos[active] = (pos[active] + step[active]) & mask
-        return slots, at
-
-    def insert(self, keys: np.ndarray, slots: np.ndarray) -> None:
-        """Add distinct keys that are not in the index yet."""
-        if 2 * (self.live + self.deleted + len(keys)) > len(self.keys):
-            self._rehash(self.live + len(keys))
-        mask = len(self.keys) - 1
-        pos, step = self._probe(keys)
-        active = np.arange(len(keys))
-        while active.size:
-            p = pos[active]
-            hk = self.keys[p]
-            free = (hk == _EMPTY) | (hk == _DELETED)
-            # keys reaching the same free position all write it; the one that stuck wins it
-            self.keys[p[free]] = keys[active[free]]
-            won = free & (self.keys[p] == keys[active])
-            self.deleted -= int((hk[won] == _DELETED).sum())
-            self.slots[p[won]] = slots[active[won]]
-            active = active[~won]
-            pos[active] = (pos[active] + step[active]) & mask
-        self.live += len(keys)
-
-    def remove(self, positions: np.ndarray) -> None:
-        self.keys[positions] = _DELETED
-        self.live -= len(positions)
-        self.deleted += len(positions)
-
-    def _rehash(self, needed: int) -> None:
-        keep = self.keys >= 0
-        keys, slots = self.keys[keep], self.slots[keep]
-        self._alloc(max(1 << 12, 1 << (2 * max(needed, 1) - 1).bit_length()))
-        self.insert(keys, slots.astype(np.int64))
+@numba.njit(cache=True, nogil=True)
+def _scatter(slots, weights, points, sign, version, w, wx, count, cell_version, dead):  # pragma: no cover
+    """Add (``sign`` +1) or take out (-1) weighted points; collects cells emptied into ``dead``."""
+    n_dead = 0
+    for i in range(slots.shape[0]):
+        s = slots[i]
+        wi = np.float64(weights[i]) * sign
+        w[s] += wi
+        wx[s, 0] += wi * points[i, 0]
+        wx[s, 1] += wi * points[i, 1]
+        wx[s, 2] += wi * points[i, 2]
+        count[s] += sign
+        cell_version[s] = version
+        if sign < 0 and count[s] == 0:
+            dead[n_dead] = s
+            n_dead += 1
+    return n_dead
 
 
 class _VoxelTable:
-    """Cells in slot arrays (freed slots reused), a hash index, and a log of removed keys."""
+    """Cells in slot arrays (freed slots reused), a hash from key to slot and a removal log.
+
+    The hash is open addressing with linear probing in compiled loops; its load (live keys plus
+    tombstones) stays <= 1/2: inserting stops there, the table is rebuilt at load 0.4 (a 1.25x
+    growth when there are no tombstones) and goes on.
+    """
 
     def __init__(self) -> None:
         self.keys = np.zeros(0, np.int64)
         self.w = np.zeros(0, np.float64)
-        self.wx = np.zeros((3, 0), np.float64)
-        self.count = np.zeros(0, np.int32)
+        self.wx = np.zeros((0, 3), np.float64)
+        self.count = np.zeros(0, np.int64)
         self.version = np.zeros(0, np.int64)
         self._used = 0  # slots ever handed out (high-water mark)
         self._free = np.zeros(0, np.int64)
-        self.index = _KeyIndex()
+        self._hkeys = np.full(1 << 12, _EMPTY, np.int64)
+        self._hslots = np.zeros(1 << 12, np.int32)
+        self._live = 0
+        self._tombs = 0
         self._log: list[tuple[int, np.ndarray]] = []  # (version, keys removed then)
 
     def __len__(self) -> int:
-        return self.index.live
+        return self._live
 
     def nbytes(self) -> int:
-        arrays = (self.keys, self.w, self.wx, self.count, self.version, self._free)
-        return sum(a.nbytes for a in arrays) + self.index.nbytes + sum(k.nbytes for _, k in self._log)
+        arrays = (self.keys, self.w, self.wx, self.count, self.version, self._free, self._hkeys, self._hslots)
+        return sum(a.nbytes for a in arrays) + sum(k.nbytes for _, k in self._log)
 
     def live_slots(self) -> np.ndarray:
         return np.flatnonzero(self.count[: self._used] > 0)
+
+    def find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(slots, hash positions)`` of keys, -1 where absent."""
+        slots, pos = np.empty(len(keys), np.int64), np.empty(len(keys), np.int64)
+        _find(self._hkeys, self._hslots, keys, slots, pos)
+        return slots, pos
+
+    def _rehash(self) -> None:
+        """A table at load 0.4 of the live keys (so it grows by 1.25x at load 1/2); drops tombstones."""
+        keep = self._hkeys >= 0
+        keys, slots = self._hkeys[keep], self._hslots[keep]
+        self._hkeys = np.full(max(1 << 12, int(2.5 * self._live) + 1), _EMPTY, np.int64)
+        self._hslots = np.zeros(len(self._hkeys), np.int32)
+        found = np.empty(len(keys), np.int64)
+        new_keys, new_pos = np.empty(len(keys), np.int64), np.empty(len(keys), np.int64)
+        _find_or_reserve(self._hkeys, self._hslots, keys, 0, len(keys), found, new_keys, new_pos)
+        self._hslots[new_pos] = slots
+        self._tombs = 0
+
+    def _insert(self, keys: np.ndarray) -> np.ndarray:
+        """Slots of keys, new cells made for absent ones; the hash load stays <= 1/2."""
+        n = len(keys)
+        slots = np.empty(n, np.int64)
+        new_keys, new_pos = np.empty(n, np.int64), np.empty(n, np.int64)
+        start = 0
+        while start < n:
+            limit = len(self._hkeys) // 2 - self._live - self._tombs
+            if limit <= 0:
+                self._rehash()
+                continue
+            done, n_new, reused = _find_or_reserve(self._hkeys, self._hslots, keys, start, limit,
+                                                   slots, new_keys, new_pos)
+            self._tombs -= reused
+            self._live += n_new
+            fresh = self._allocate(n_new)
+            self.keys[fresh] = new_keys[:n_new]
+            self.w[fresh] = 0.0
+            self.wx[fresh] = 0.0
+            self.count[fresh] = 0
+            self._hslots[new_pos[:n_new]] = fresh
+            part = slots[start:done]
+            placeholder = part < 0
+            part[placeholder] = fresh[-part[placeholder] - 1]
+            start = done
+        return slots
 
     def _allocate(self, n: int) -> np.ndarray:
         reuse = self._free[len(self._free) - min(n, len(self._free)):]
@@ -213,14 +275,11 @@ class _VoxelTable:
         if self._used + fresh > len(self.keys):
             cap = len(self.keys)
             new = max(cap + cap // 4, self._used + fresh, 1024)
-            for name in ("keys", "w", "count", "version"):
+            for name in ("keys", "w", "wx", "count", "version"):
                 old = getattr(self, name)
-                arr = np.zeros(new, old.dtype)
+                arr = np.zeros((new,) + old.shape[1:], old.dtype)
                 arr[: self._used] = old[: self._used]
                 setattr(self, name, arr)
-            wx = np.zeros((3, new), np.float64)
-            wx[:, : self._used] = self.wx[:, : self._used]
-            self.wx = wx
         slots = np.concatenate([reuse, np.arange(self._used, self._used + fresh)])
         self._used += fresh
         return slots
@@ -228,31 +287,23 @@ class _VoxelTable:
     def accumulate(self, keys: np.ndarray, weights: np.ndarray, points: np.ndarray, sign: int,
                    version: int) -> None:
         """Add points (``sign=+1``) or take out (``-1``) points exactly as they were added."""
-        if len(keys) == 0:
+        n = len(keys)
+        if n == 0:
             return
-        u, sw, swx, cnt = aggregate(keys, weights, points)
-        slots, _ = self.index.find(u)
-        missing = slots < 0
-        if missing.any():
-            if sign < 0:
-                raise RuntimeError("fusion map: taking out points that were never added")
-            fresh = self._allocate(int(missing.sum()))
-            self.keys[fresh] = u[missing]
-            self.w[fresh] = 0.0
-            self.wx[:, fresh] = 0.0
-            self.count[fresh] = 0
-            self.index.insert(u[missing], fresh)
-            slots[missing] = fresh
-        self.w[slots] += sign * sw
-        self.wx[:, slots] += sign * swx
-        self.count[slots] += sign * cnt.astype(np.int32)
-        self.version[slots] = version
         if sign > 0:
-            return
-        dead = slots[self.count[slots] == 0]
-        if len(dead):  # emptied cells: freed (zeroed when handed out again)
+            slots = self._insert(keys)
+        else:
+            slots = self.find(keys)[0]
+            if (slots < 0).any():
+                raise RuntimeError("fusion map: taking out points that were never added")
+        dead = np.empty(n if sign < 0 else 0, np.int64)
+        n_dead = _scatter(slots, weights, points, sign, version, self.w, self.wx, self.count, self.version, dead)
+        if n_dead:  # emptied cells: freed (zeroed when handed out again)
+            dead = dead[:n_dead]
             gone = self.keys[dead]
-            self.index.remove(self.index.find(gone)[1])
+            self._hkeys[self.find(gone)[1]] = _DELETED
+            self._live -= n_dead
+            self._tombs += n_dead
             self._free = np.concatenate([self._free, dead])
             self._log.append((version, gone))
 
@@ -262,7 +313,7 @@ class _VoxelTable:
         if not chunks:
             return np.zeros(0, np.int64)
         gone = np.unique(np.concatenate(chunks))
-        return gone[self.index.find(gone)[0] < 0]
+        return gone[self.find(gone)[0] < 0]
 
     def forget_removals(self, upto: int) -> None:
         """Drop the removal log up to and including version ``upto``."""
@@ -417,7 +468,8 @@ class FusionMap:
         if since is not None:
             keep &= t.version[slots] > since
         slots = slots[keep]
-        return t.keys[slots], (t.wx[:, slots] / t.w[slots]).T.astype(np.float32), t.w[slots].astype(np.float32)
+        slots = slots[np.argsort(t.keys[slots])]
+        return t.keys[slots], (t.wx[slots] / t.w[slots, None]).astype(np.float32), t.w[slots].astype(np.float32)
 
     def points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The fused map: ``(keys (M,) int64, points (M, 3) float32, conf (M,) float32)``."""

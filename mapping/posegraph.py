@@ -52,6 +52,7 @@ class PoseGraphConfig:
     loop_iterations: int = 20  # at most this many extra ISAM2 updates after a loop closure
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
+    factorization: str = "QR"  # ISAM2's "CHOLESKY" hit an indeterminate system on a 4 000-node loop
     loop_gate: float = 0.999  # chi-square quantile (7 dof) above which a loop is inconsistent
 
 
@@ -75,6 +76,7 @@ class PoseGraph:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.config.relinearize_threshold)
         params.relinearizeSkip = self.config.relinearize_skip
+        params.setFactorization(self.config.factorization)
         self._isam = gtsam.ISAM2(params)
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
