@@ -195,8 +195,8 @@ class _VoxelTable:
     """Cells in slot arrays (freed slots reused), a hash from key to slot and a removal log.
 
     The hash is open addressing with linear probing in compiled loops; its load (live keys plus
-    tombstones) stays <= 1/2: inserting stops there, the table is rebuilt at load 0.4 (a 1.25x
-    growth when there are no tombstones) and goes on.
+    tombstones) stays <= 1/2: inserting stops there, the table is rebuilt (see ``_rehash``) and
+    goes on.
     """
 
     def __init__(self) -> None:
@@ -230,7 +230,7 @@ class _VoxelTable:
         return slots, pos
 
     def _rehash(self) -> None:
-        """A table at load 0.4 of the live keys (so it grows by 1.25x at load 1/2); drops tombstones."""
+        """Rebuild at load 0.4 of the live keys (a 1.25x growth at load 1/2), dropping tombstones."""
         keep = self._hkeys >= 0
         keys, slots = self._hkeys[keep], self._hslots[keep]
         self._hkeys = np.full(max(1 << 12, int(2.5 * self._live) + 1), _EMPTY, np.int64)
@@ -274,7 +274,7 @@ class _VoxelTable:
         fresh = n - len(reuse)
         if self._used + fresh > len(self.keys):
             cap = len(self.keys)
-            new = max(cap + cap // 4, self._used + fresh, 1024)
+            new = max(cap + cap // 2, self._used + fresh, 1024)
             for name in ("keys", "w", "wx", "count", "version"):
                 old = getattr(self, name)
                 arr = np.zeros((new,) + old.shape[1:], old.dtype)

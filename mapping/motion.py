@@ -109,11 +109,6 @@ class MotionModel:
     def velocity(self) -> np.ndarray:
         return self._kf.x[3:6].copy()
 
-    @property
-    def covariance(self) -> np.ndarray:
-        """12x12 covariance of ``[p, v, dtheta, w]``."""
-        return self._kf.P.copy()
-
     def predict(self, t: float) -> np.ndarray:
         """Advance to time ``t`` (seconds) and return the predicted ``T_wc``."""
         if self._t is None:
@@ -146,11 +141,6 @@ class MotionModel:
         ps = self.config.position_sigma if position_sigma is None else position_sigma
         rs = self.config.rotation_sigma if rotation_sigma is None else rotation_sigma
         return np.diag([ps**2] * 3 + [rs**2] * 3)
-
-    def mahalanobis2(self, T_wc: np.ndarray, position_sigma: float | None = None,
-                     rotation_sigma: float | None = None) -> float:
-        """Squared Mahalanobis distance of a pose measurement to the current prediction."""
-        return self._innovation(T_wc, self._measurement_cov(position_sigma, rotation_sigma))[1]
 
     def update(self, T_wc: np.ndarray, position_sigma: float | None = None,
                rotation_sigma: float | None = None) -> GateResult:

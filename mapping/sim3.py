@@ -108,10 +108,6 @@ class Sim3:
     def __matmul__(self, other: "Sim3") -> "Sim3":
         return Sim3(self.R @ other.R, self.s * (self.R @ other.t) + self.t, self.s * other.s)
 
-    def log(self) -> np.ndarray:
-        """A simple 7-vector ``[rotvec, t, log s]`` (not the group logarithm; for small errors)."""
-        return np.concatenate([so3_log(self.R), self.t, [np.log(self.s)]])
-
     def distance(self, other: "Sim3") -> tuple[float, float, float]:
         """Rotation angle (rad), translation distance and |log scale ratio| between two transforms."""
         d = self.inverse() @ other

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from event3r_stream.mapping import synthetic as syn
-from event3r_stream.mapping.fusion import FusionConfig, FusionMap, voxel_keys
+from event3r_stream.mapping.fusion import FusionConfig, FusionMap, key_centres, voxel_keys
 from event3r_stream.mapping.sim3 import Sim3, so3_exp
 
 W, H, F = 40, 30, 32.0
@@ -201,3 +201,12 @@ def test_bad_input_is_reported() -> None:
         fmap.add_keyframe(0, np.ones((4, 4, 3)), np.full((4, 4), 2.0), Sim3.identity())
     with pytest.raises(ValueError, match="update of shape"):
         fmap.update_keyframe(0, np.ones((3, 4, 3)), np.full((3, 4), 2.0))
+
+
+def test_voxel_keys_and_centres_are_inverse() -> None:
+    pts = np.random.default_rng(6).uniform(-50, 50, size=(1000, 3))
+    keys, ok = voxel_keys(pts, VOXEL)
+    assert ok.all()
+    assert np.abs(key_centres(keys, VOXEL) - pts).max() <= VOXEL / 2 + 1e-9
+    far = np.array([[0.0, 0.0, 1e6]])  # beyond +-2^20 cells
+    assert not voxel_keys(far, VOXEL)[1].any()

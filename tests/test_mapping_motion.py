@@ -38,6 +38,7 @@ def tracked(n: int = 40) -> tuple[MotionModel, np.random.Generator, float]:
 
 def test_prediction_follows_constant_velocity() -> None:
     mm, _, t = tracked()
+    assert mm.initialized and mm.velocity[0] > 0.5  # moving along +x at 1 m/s
     last = mm.pose()
     pred = mm.predict(t + DT)
     truth = pose_at(t + DT)
@@ -87,6 +88,7 @@ def test_long_gap_without_measurements_is_loss() -> None:
 
 def test_misuse_is_reported() -> None:
     mm = MotionModel()
+    assert not mm.initialized and not mm.lost
     with pytest.raises(RuntimeError, match="before reset"):
         mm.predict(0.0)
     mm.reset(1.0, np.eye(4))

@@ -10,6 +10,7 @@ from event3r_stream.mapping.keyframes import Covisibility, KeyframePolicy
 from event3r_stream.mapping.loop_closure import LoopConfig, LoopDetector
 from event3r_stream.mapping.motion import MotionModel
 from event3r_stream.mapping.posegraph import PoseGraph
+from event3r_stream.mapping.sim3 import Sim3
 
 W, H, F = 32, 24, 26.0
 K = synthetic.pinhole(W, H, F)
@@ -46,7 +47,7 @@ def test_streaming_loop_tracks_closes_the_loop_and_fuses() -> None:
     fmap = FusionMap(FusionConfig(voxel_size=0.05))
     window_of: dict[int, int] = {}  # keyframe id -> the window it was made from
     first, _ = model(0, 1)
-    graph.add_keyframe(0, synthetic.Sim3.from_pose(T[0]))
+    graph.add_keyframe(0, Sim3.from_pose(T[0]))
     graph.update()
     fmap.add_keyframe(0, first.pts1, first.conf1, graph.pose(0))
     covis.add(0)
