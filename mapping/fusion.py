@@ -18,6 +18,8 @@ volume: fusing the same place again only changes weights, emptied cells are free
 reused), and the log of removed keys (for deltas) is dropped once the delta consumer has been
 sent it, or after ``tombstone_versions`` versions.
 
+The hash lookups and the accumulation are compiled loops (numba), the rest is numpy.
+
 Every change bumps ``version`` and stamps the cells it touched; ``delta(since)`` gives the cells
 added or changed and the cells removed since a version, for publishing (a late joiner takes
 ``delta(0)``, or ``points()``). ``to_ply_bytes()`` gives the map as a binary little-endian PLY
