@@ -9,15 +9,19 @@ from scipy.spatial.transform import Rotation
 def tum_rows(t_s: np.ndarray, T_wc: np.ndarray) -> np.ndarray:
     """``(N, 8)`` TUM rows from times ``(N,)`` in seconds and poses ``(N, 4, 4)``."""
     T_wc = np.asarray(T_wc, dtype=np.float64).reshape(-1, 4, 4)
-    q = Rotation.from_matrix(T_wc[:, :3, :3]).as_quat()  # x y z w
-    return np.column_stack([np.asarray(t_s, dtype=np.float64).reshape(-1), T_wc[:, :3, 3], q])
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    if len(t) != len(T_wc):
+        raise ValueError(f"tum_rows: {len(t)} times for {len(T_wc)} poses")
+    q = Rotation.from_matrix(T_wc[:, :3, :3]).as_quat() if len(T_wc) else np.zeros((0, 4))  # x y z w
+    return np.column_stack([t, T_wc[:, :3, 3], q])
 
 
 def matrices(rows: np.ndarray) -> np.ndarray:
     """``(N, 4, 4)`` camera-to-world poses from ``(N, 8)`` TUM rows."""
     rows = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
     T = np.tile(np.eye(4), (len(rows), 1, 1))
-    T[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
+    if len(rows):
+        T[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
     T[:, :3, 3] = rows[:, 1:4]
     return T
 

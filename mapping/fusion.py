@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 import numba
 import numpy as np
 
+from ..ply import encode_ply
 from .sim3 import Sim3
 
 _BITS = 21
@@ -519,18 +520,4 @@ class FusionMap:
     def to_ply_bytes(self) -> bytes:
         """The fused map as binary little-endian PLY: ``x y z confidence`` (float32)."""
         _, pts, conf = self.points()
-        return ply_bytes(pts, conf)
-
-
-def ply_bytes(points: np.ndarray, conf: np.ndarray) -> bytes:
-    """Binary little-endian PLY of points (N, 3) with a confidence per point (all float32)."""
-    n = len(points)
-    header = (
-        "ply\nformat binary_little_endian 1.0\ncomment event3r-stream fused map\n"
-        f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
-        "property float confidence\nend_header\n"
-    ).encode("ascii")
-    body = np.empty((n, 4), dtype="<f4")
-    body[:, :3] = points
-    body[:, 3] = conf
-    return header + body.tobytes()
+        return encode_ply(pts, conf)

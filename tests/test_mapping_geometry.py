@@ -150,14 +150,13 @@ def test_keyframe_relative_measures_between_stored_pointmaps() -> None:
 
 
 def test_tum_rows_roundtrip_and_order() -> None:
-    from event3r_stream.mapping.trajectory import poses_from_tum, tum_rows
+    from event3r_stream.poses import matrices, tum_rows
 
     T = syn.loop_trajectory(5)
     rows = tum_rows(np.arange(5) * 0.05, T)
     assert rows.shape == (5, 8)
-    t, back = poses_from_tum(rows)
-    np.testing.assert_allclose(back, T, atol=1e-12)
-    np.testing.assert_allclose(t, np.arange(5) * 0.05)
+    np.testing.assert_allclose(matrices(rows), T, atol=1e-12)
+    np.testing.assert_allclose(rows[:, 0], np.arange(5) * 0.05)
     # x y z w: a rotation about z by 90 degrees has qz = qw = sqrt(1/2)
     Rz = np.eye(4)
     Rz[:3, :3] = so3_exp([0, 0, np.pi / 2])

@@ -86,3 +86,19 @@ def test_reconstruction_metrics_of_offset_planes():
     assert m["normal_consistency"] == pytest.approx(1.0)
     half = pred[pred[:, 0] < 0.5]
     assert metrics.reconstruction_metrics(half, gt)["completion"] > 0.2
+
+
+def test_evo_ate_equals_a_direct_umeyama_computation():
+    from event3r_stream.mapping.geometry import umeyama
+
+    rng = np.random.default_rng(3)
+    t = np.linspace(0, 4, 60)
+    ref = np.column_stack([np.cos(t), np.sin(2 * t), 0.3 * t])
+    S = Rotation.from_euler("xyz", [0.2, 0.5, -0.4])
+    est = 0.7 * S.apply(ref) + [0.5, -1.0, 2.0] + rng.normal(0, 0.02, ref.shape)
+    q = np.tile([0, 0, 0, 1.0], (60, 1))
+    m = metrics.trajectory_metrics(_tum(t, ref, q), _tum(t, est, q))
+    fit = umeyama(est, ref)  # maps the estimate onto the reference
+    direct = np.sqrt(np.mean(np.sum((fit.apply(est) - ref) ** 2, axis=1)))
+    assert m["ate_rmse"] == pytest.approx(direct, rel=1e-6)
+    assert m["ate_rmse"] > 0.01
