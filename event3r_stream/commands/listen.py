@@ -8,12 +8,8 @@ seconds and once more on exit (Ctrl-C, SIGTERM, ``--duration``, ``--until-finish
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
 import time
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 from tqdm import tqdm
 
@@ -41,15 +37,14 @@ def run(args: argparse.Namespace) -> int:
     saver = _Saver(args.out, listener)
     started = time.monotonic()
     try:
-        with _sigterm_as_interrupt():
-            joined = listener.sync(timeout=args.join_timeout)
-            st = listener.stats()
-            if joined:
-                print(f"joined run {args.run!r}: map of {st['map_points']} points (version {st['map_version']}), "
-                      f"{st['trajectory']} poses")
-            else:
-                print(f"run {args.run!r} does not answer on {listener.keys.map} yet; waiting for it")
-            _follow(args, listener, saver, started)
+        joined = listener.sync(timeout=args.join_timeout)
+        st = listener.stats()
+        if joined:
+            print(f"joined run {args.run!r}: map of {st['map_points']} points (version {st['map_version']}), "
+                  f"{st['trajectory']} poses")
+        else:
+            print(f"run {args.run!r} does not answer on {listener.keys.map} yet; waiting for it")
+        _follow(args, listener, saver, started)
     except KeyboardInterrupt:
         print("stopping")
     finally:
@@ -103,20 +98,3 @@ class _Saver:
         outputs.write_map(self.map_path, snap.points, snap.conf)
         outputs.write_trajectory(self.trajectory_path, rows)
         self._written = state
-
-
-@contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """Treat SIGTERM like Ctrl-C so that the files are flushed (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def raise_interrupt(*_: object) -> None:
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, raise_interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)

@@ -1,0 +1,277 @@
+"""The per-window reconstruction loop: Event3R pairs against keyframes -> poses, keyframes, map.
+
+For every voxelized window, the current keyframe and the window run through Event3R in both
+orders (the keyframe's encoding is cached); the two orders give a relative Sim(3) with its
+uncertainty (``mapping.geometry``); the Kalman motion model gates it; the keyframe policy
+decides whether the window becomes a keyframe (then: covisibility and loop-closure factors,
+ISAM2, fusion); otherwise the window refines the keyframe's pointmap. The recipe is the one
+of :mod:`event3r_stream.mapping`'s docstring.
+
+The world is in the first keyframe's scale (the network's normalized units); the first window
+is the first keyframe and the origin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from .mapping import geometry
+from .mapping.fusion import FusionConfig, FusionMap
+from .mapping.keyframes import Covisibility, KeyframePolicy
+from .mapping.loop_closure import LoopConfig, LoopDetector
+from .mapping.motion import MotionConfig, MotionModel
+from .mapping.posegraph import PoseGraph
+from .mapping.sim3 import Sim3
+
+# What a window's pose is based on.
+KEYFRAME, TRACKED, PREDICTED, RESET = "keyframe", "tracked", "predicted", "reset"
+
+
+class PairModel(Protocol):
+    """What the loop needs of a predictor (:class:`event3r_stream.model.predictor.Predictor`)."""
+
+    def encode(self, vox: Any) -> Any: ...
+    def predict_encoded(self, e1: Any, e2: Any) -> Any: ...
+    def descriptor(self, enc: Any) -> Any: ...
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Settings of the loop (``[tracking]``, ``[keyframe]``, ``[loop]``, ``[motion]``, ``[fusion]``
+    tables of ``configs/pipeline/*.toml``)."""
+
+    covisibility: int = 2  # between-factors from a new keyframe to this many previous ones
+    loop_closure: bool = True
+    cached_encodings: int = 4  # keyframe encodings kept; older ones are re-encoded on demand
+    voxel_fraction: float = 0.01  # fusion voxel size relative to the first keyframe's median depth
+    min_conf: float = 1.5
+    keyframe: KeyframePolicy = field(default_factory=KeyframePolicy)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+
+    @classmethod
+    def from_dict(cls, cfg: dict[str, Any]) -> "TrackingConfig":
+        """Build from the pipeline config's tables (missing values keep their defaults)."""
+        return cls(
+            **cfg.get("tracking", {}),
+            keyframe=KeyframePolicy(**cfg.get("keyframe", {})),
+            loop=LoopConfig(**cfg.get("loop", {})),
+            motion=MotionConfig(**cfg.get("motion", {})),
+            fusion=FusionConfig(**cfg.get("fusion", {})),
+        )
+
+
+@dataclass(frozen=True)
+class WindowPose:
+    """The outcome of one window: its camera-to-world pose at the centre-bin time."""
+
+    index: int
+    t_s: float
+    T_wc: np.ndarray
+    keyframe: int  # the keyframe it was measured against (or became)
+    quality: float
+    status: str  # KEYFRAME, TRACKED, PREDICTED (gate rejected) or RESET (tracking re-anchored)
+    moved: tuple[int, ...] = ()  # keyframes whose optimized poses changed
+
+
+@dataclass
+class _Keyframe:
+    id: int
+    window: int
+    t_s: float
+    vox: np.ndarray
+    encoded: Any | None
+
+
+class Reconstruction:
+    """Streaming state: keyframes, pose graph, motion model, loop detector, fusion map."""
+
+    def __init__(self, model: PairModel, K: np.ndarray, size: tuple[int, int], config: TrackingConfig | None = None):
+        """``K`` and ``size = (width, height)`` describe the model grid the pointmaps live on."""
+        self.model = model
+        self.K = np.asarray(K, dtype=np.float64)
+        self.size = size
+        self.config = config or TrackingConfig()
+        self.graph = PoseGraph()
+        self.motion = MotionModel(self.config.motion)
+        self.covis = Covisibility(window=self.config.covisibility)
+        self.loops = LoopDetector(self.config.loop)
+        self.fmap: FusionMap | None = None  # made with the first keyframe (its scale sets the voxel size)
+        self.keyframes: dict[int, _Keyframe] = {}
+        self.current = -1
+        self.counts = {KEYFRAME: 0, TRACKED: 0, PREDICTED: 0, RESET: 0, "loops": 0}
+        self._pending: tuple[int, float, np.ndarray, Any] | None = None
+
+    # --- the loop ------------------------------------------------------------------------
+
+    def step(self, vox: np.ndarray, t_s: float, index: int) -> WindowPose:
+        """Process one voxelized window (model grid) at its centre-bin time ``t_s``."""
+        enc = self.model.encode(vox)
+        if not self.keyframes:
+            if self._pending is None:
+                self._pending = (index, t_s, vox, enc)
+                self.counts[KEYFRAME] += 1
+                return WindowPose(index, t_s, np.eye(4), 0, 1.0, KEYFRAME)
+            ab, ba = self._pair(self._pending[3], enc)
+            self._first_keyframe(ab)
+        else:
+            ab, ba = self._pair(self._encoding(self.current), enc)
+        return self._track(vox, enc, t_s, index, ab, ba)
+
+    def _track(self, vox, enc, t_s, index, ab, ba) -> WindowPose:
+        kf = self.current
+        stored = self.fmap.keyframe(kf)[0]
+        try:
+            rel = geometry.keyframe_relative(ab, ba, pts_a=stored)
+        except ValueError:  # too few confident pixels: no measurement
+            rel = None
+        self.motion.predict(t_s)
+        if rel is None:
+            return self._predicted(index, t_s, kf)
+        S_wk = self.graph.pose(kf)
+        S_wc = S_wk @ rel.S
+        gate = self.motion.update(S_wc.T_wc, max(rel.sigmas[3] * S_wk.s, 1e-3), max(rel.sigmas[0], 1e-3))
+        if gate.lost:
+            return self._recover(vox, enc, t_s, index, S_wc, rel, ba)
+        if not gate.accepted:
+            return self._predicted(index, t_s, kf)
+        new, _ = self.config.keyframe.decide(rel, geometry.overlap_fraction(ab.pts2, ab.conf2, self.K, self.size))
+        if new:
+            n, moved = self._add_keyframe(vox, enc, t_s, index, S_wc, {kf: rel}, ba)
+            self.counts[KEYFRAME] += 1
+            return WindowPose(index, t_s, self.graph.pose(n).T_wc, n, rel.quality, KEYFRAME, moved)
+        s = geometry.scale_between(ab.pts1, stored, (ab.conf1 >= self.config.min_conf).astype(float))
+        self.fmap.update_keyframe(kf, s * ab.pts1, ab.conf1)
+        self.counts[TRACKED] += 1
+        return WindowPose(index, t_s, S_wc.T_wc, kf, rel.quality, TRACKED)
+
+    def _predicted(self, index: int, t_s: float, kf: int) -> WindowPose:
+        self.counts[PREDICTED] += 1
+        return WindowPose(index, t_s, self.motion.pose(), kf, 0.0, PREDICTED)
+
+    def _recover(self, vox, enc, t_s, index, S_wc: Sim3, rel, ba) -> WindowPose:
+        """Tracking lost: relocalize against all keyframes, else re-anchor on the measurement."""
+        measured = {self.current: rel}
+        if self.config.loop_closure and len(self.loops):
+            closure = self.loops.relocalize(self._descriptor(enc), lambda c: self._verify(c, enc))
+            if closure is not None:
+                ab_m, ba_m = self._pair(self._encoding(closure.match), enc)
+                try:
+                    rel_m = geometry.keyframe_relative(ab_m, ba_m, pts_a=self.fmap.keyframe(closure.match)[0])
+                    measured, ba = {closure.match: rel_m}, ba_m
+                    S_wc = self.graph.pose(closure.match) @ rel_m.S
+                except ValueError:
+                    pass
+        self.motion.reset(t_s, S_wc.T_wc)
+        n, moved = self._add_keyframe(vox, enc, t_s, index, S_wc, measured, ba)
+        self.counts[RESET] += 1
+        return WindowPose(index, t_s, self.graph.pose(n).T_wc, n, rel.quality, RESET, moved)
+
+    # --- keyframes -------------------------------------------------------------------------
+
+    def _first_keyframe(self, ab: geometry.PairOutput) -> None:
+        index, t_s, vox, enc = self._pending
+        self._pending = None
+        depth = geometry.median_depth(ab.pts1, ab.conf1, self.config.min_conf)
+        voxel = self.config.voxel_fraction * (depth if np.isfinite(depth) and depth > 0 else 1.0)
+        self.fmap = FusionMap(FusionConfig(**{**self.config.fusion.__dict__, "voxel_size": voxel}))
+        self.keyframes[0] = _Keyframe(0, index, t_s, vox, enc)
+        self.graph.add_keyframe(0, Sim3.identity())
+        self.graph.update()
+        self.covis.add(0)
+        self.loops.add(0, self._descriptor(enc))
+        self.fmap.add_keyframe(0, ab.pts1, ab.conf1, self.graph.pose(0))
+        self.motion.reset(t_s, np.eye(4))
+        self.current = 0
+
+    def _add_keyframe(self, vox, enc, t_s, index, S_wc: Sim3, measured: dict, ba) -> tuple[int, tuple[int, ...]]:
+        """Make the window keyframe ``n``: graph node, factors, loop closures, fusion.
+
+        ``measured`` maps keyframes to their ``RelativePose`` to the window, all measured with the
+        window's pointmap ``ba.pts1``, which becomes the keyframe's stored pointmap.
+        """
+        n = max(self.keyframes) + 1
+        self.keyframes[n] = _Keyframe(n, index, t_s, vox, enc)
+        self.graph.add_keyframe(n, S_wc)
+        for other in self.covis.add(n):
+            rel = measured.get(other)
+            if rel is None:
+                ab_o, ba_o = self._pair(self._encoding(other), enc)
+                try:
+                    rel = geometry.keyframe_relative(ab_o, ba_o, self.fmap.keyframe(other)[0], ba.pts1)
+                except ValueError:
+                    continue
+            self.graph.add_between(other, n, rel)
+        for m, rel in measured.items():
+            if m not in self.covis.neighbors(n):
+                self.graph.add_between(m, n, rel)
+                self.covis.link(n, m)
+        if self.config.loop_closure:
+            for c in self.loops.detect(n, self._descriptor(enc), lambda c: self._verify(c, enc, ba.pts1)):
+                self.graph.add_loop(n, c.match, c.relative)
+                self.covis.link(n, c.match)
+                self.counts["loops"] += 1
+        else:
+            self.loops.add(n, self._descriptor(enc))
+        moved = set(self.graph.update())
+        self.graph.reject_inconsistent_loops()
+        self.fmap.add_keyframe(n, ba.pts1, ba.conf1, self.graph.pose(n))
+        moved.discard(n)
+        if moved:
+            self.fmap.set_poses({k: self.graph.pose(k) for k in moved})
+        self.current = n
+        self._trim_encodings()
+        return n, tuple(sorted(moved))
+
+    def _verify(self, candidate: int, enc, pts_query: np.ndarray | None = None):
+        """``S_{query,candidate}`` from the pair (query window, candidate keyframe), or None."""
+        ab, ba = self._pair(enc, self._encoding(candidate))
+        try:
+            return geometry.keyframe_relative(ab, ba, pts_query, self.fmap.keyframe(candidate)[0])
+        except ValueError:
+            return None
+
+    def _encoding(self, kf: int):
+        k = self.keyframes[kf]
+        if k.encoded is None:
+            k.encoded = self.model.encode(k.vox)
+        return k.encoded
+
+    def _trim_encodings(self) -> None:
+        for kf in sorted(self.keyframes)[: -self.config.cached_encodings]:
+            self.keyframes[kf].encoded = None
+
+    # --- model glue ------------------------------------------------------------------------
+
+    def _pair(self, e1, e2) -> tuple[geometry.PairOutput, geometry.PairOutput]:
+        """Both inference orders of (e1, e2) as mapping's ``PairOutput`` s."""
+        p = self.model.predict_encoded(e1, e2).numpy()
+        ab = geometry.PairOutput(p["pts1"][0], p["conf1"][0], p["pts2_in_1"][0], p["conf2_in_1"][0])
+        ba = geometry.PairOutput(p["pts2"][0], p["conf2"][0], p["pts1_in_2"][0], p["conf1_in_2"][0])
+        return ab, ba
+
+    def _descriptor(self, enc) -> np.ndarray:
+        return np.asarray(self.model.descriptor(enc).cpu().numpy()[0], dtype=np.float32)
+
+    # --- results ---------------------------------------------------------------------------
+
+    def keyframe_states(self) -> list[tuple[int, float, Sim3, np.ndarray, np.ndarray]]:
+        """``(id, t_s, S_wk, depth (H,W) in world scale, conf)`` of every keyframe, by id."""
+        out = []
+        if self.fmap is None:
+            return out
+        for kf in sorted(self.fmap.keyframes):
+            pts, conf, pose = self.fmap.keyframe(kf)
+            out.append((kf, self.keyframes[kf].t_s, pose, (pose.s * pts[..., 2]).astype(np.float32),
+                        np.asarray(conf, dtype=np.float32)))
+        return out
+
+    def map_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(ids, points, confidence)`` of the fused map."""
+        if self.fmap is None:
+            return np.zeros(0, np.uint64), np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+        return self.fmap.points()

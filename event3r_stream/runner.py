@@ -1,0 +1,288 @@
+"""The streaming runner: source -> windows -> voxels -> reconstruction -> files and zenoh.
+
+A source thread reads event chunks and cuts windows into a bounded queue; the main thread
+voxelizes, runs :class:`~event3r_stream.pipeline.Reconstruction` and feeds the sinks.
+
+- Offline (``live=False``) the source waits when the queue is full: no window is dropped.
+- Live (``live=True``) the source never waits: when inference falls behind and the queue is
+  full, the **oldest** queued window is dropped (keeping latency bounded and the newest data),
+  counted in ``dropped_windows`` and published in the status.
+
+Outputs are rewritten atomically every ``flush_s`` seconds and at the end; Ctrl-C or SIGTERM
+stops the run after the current window and still writes every file for what was processed.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from .camera import GridFit
+from .events import Events
+from .io import outputs
+from .pipeline import KEYFRAME, Reconstruction, WindowPose
+from .poses import tum_rows
+from .voxel import Voxelizer
+from .windowing import EventWindow, Windower
+
+
+class WindowQueue:
+    """A bounded hand-over of windows between the source thread and the consumer."""
+
+    def __init__(self, size: int, drop_oldest: bool):
+        self._items: collections.deque = collections.deque()
+        self._size = max(1, size)
+        self._drop = drop_oldest
+        self._cv = threading.Condition()
+        self.dropped = 0
+        self.closed = False
+
+    def put(self, item: Any, stop: threading.Event) -> None:
+        """Queue ``item``; offline waits for room (until ``stop``), live drops the oldest."""
+        with self._cv:
+            while len(self._items) >= self._size and not self._drop and not stop.is_set():
+                self._cv.wait(0.1)
+            if len(self._items) >= self._size and self._drop:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self._cv.notify_all()
+
+    def close(self) -> None:
+        """No more items will come."""
+        with self._cv:
+            self.closed = True
+            self._cv.notify_all()
+
+    def get(self) -> Any | None:
+        """The next item, or None once closed and empty."""
+        with self._cv:
+            while not self._items and not self.closed:
+                self._cv.wait(0.1)
+            item = self._items.popleft() if self._items else None
+            self._cv.notify_all()
+            return item
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """How a run is paced and written (``[window]``, ``[live]``, ``[output]`` of the pipeline config)."""
+
+    live: bool = False
+    queue_size: int = 4
+    flush_s: float = 5.0
+    delta_every: int = 1  # publish map deltas every this many windows
+
+
+class Runner:
+    """Joins a source of event chunks to the reconstruction and the sinks."""
+
+    def __init__(
+        self,
+        recon: Reconstruction,
+        voxelizer: Voxelizer,
+        windower: Windower,
+        out_dir: str | Path,
+        settings: RunSettings = RunSettings(),
+        publisher: Any | None = None,
+        progress: Callable[[int, float], None] | None = None,
+    ):
+        """``publisher`` is an :class:`event3r_stream.io.transport.RunPublisher` (or None);
+        ``progress(windows, stream_s)`` is called after every window."""
+        self.recon = recon
+        self.voxelizer = voxelizer
+        self.windower = windower
+        self.out = Path(out_dir)
+        self.settings = settings
+        self.publisher = publisher
+        self.progress = progress
+        self.sensor = voxelizer.camera
+        self.rows: list[np.ndarray] = []
+        self.latency_ms: list[float] = []
+        self.lock = threading.Lock()  # guards the reconstruction against zenoh's query threads
+        self.queue = WindowQueue(settings.queue_size, drop_oldest=settings.live)
+        self.stop = threading.Event()
+        self.events = 0
+        self.stream_s = 0.0
+        self.interrupted = False
+        self._source_error: BaseException | None = None
+        self._map_since = 0
+        self._depth_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._t_first: float | None = None
+        self._wall0 = 0.0
+        if publisher is not None:
+            publisher.serve(map_provider=self._map_snapshot, trajectory_provider=self._trajectory_rows)
+
+    # --- threads ---------------------------------------------------------------------------
+
+    def _produce(self, chunks: Iterable[Events]) -> None:
+        try:
+            for window in self.windower.windows(chunks):
+                if self.stop.is_set():
+                    break
+                self.queue.put((window, time.perf_counter()), self.stop)
+        except BaseException as exc:  # noqa: BLE001 - handed to the consumer thread
+            self._source_error = exc
+        finally:
+            self.queue.close()
+
+    def run(self, chunks: Iterable[Events]) -> dict[str, Any]:
+        """Process the whole source (or until interrupted); returns the summary written."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._wall0 = time.perf_counter()
+        source = threading.Thread(target=self._produce, args=(chunks,), name="event-source", daemon=True)
+        source.start()
+        last_flush = time.perf_counter()
+        try:
+            while (item := self.queue.get()) is not None:
+                self._process(*item)
+                if time.perf_counter() - last_flush > self.settings.flush_s:
+                    self.flush()
+                    last_flush = time.perf_counter()
+            if self._source_error is not None:
+                raise self._source_error
+        except KeyboardInterrupt:
+            self.interrupted = True
+            raise
+        finally:
+            self.stop.set()
+            summary = self.flush()
+            if self.publisher is not None:
+                self.publisher.close("interrupted" if self.interrupted else "finished")
+        return summary
+
+    # --- per window ------------------------------------------------------------------------
+
+    def _process(self, window: EventWindow, queued_at: float) -> None:
+        t0 = time.perf_counter()
+        vox = self.voxelizer(window.events, window.t0_us, window.dt_us)
+        with self.lock:
+            pose = self.recon.step(vox, window.t_ref_s, window.index)
+            self.rows.append(tum_rows([pose.t_s], pose.T_wc)[0])
+        self.events += len(window.events)
+        if self._t_first is None:
+            self._t_first = window.t0_us * 1e-6
+        self.stream_s = window.t_end_us * 1e-6 - self._t_first
+        now = time.perf_counter()
+        self.latency_ms.append((now - queued_at) * 1e3)
+        if self.publisher is not None:
+            self._publish(pose, now - t0)
+        if self.progress is not None:
+            self.progress(len(self.rows), self.stream_s)
+
+    def _publish(self, pose: WindowPose, compute_s: float) -> None:
+        pub = self.publisher
+        pub.pose(pose.t_s, pose.T_wc, pose.keyframe, pose.quality)
+        if pose.status == KEYFRAME or pose.moved:
+            with self.lock:
+                states = {k[0]: k for k in self.recon.keyframe_states()}
+            for kf in {pose.keyframe, *pose.moved} & states.keys():
+                _, t_s, S, depth, conf = states[kf]
+                pub.keyframe(kf, t_s, S.T_wc, self.recon.K, depth, conf)
+        if len(self.rows) % self.settings.delta_every == 0:
+            self._publish_delta()
+        pub.status(self.counts(compute_s))
+
+    def _publish_delta(self) -> None:
+        with self.lock:
+            if self.recon.fmap is None or self.recon.fmap.version == self._map_since:
+                return
+            d = self.recon.fmap.delta(self._map_since)
+            self._map_since = d.version
+            # a full delta skips a version so that listeners re-fetch the whole map
+            version = self.publisher.map_version + (2 if d.full else 1)
+            self.publisher.map_delta(d.keys.astype(np.uint64), d.points, d.conf,
+                                     d.removed.astype(np.uint64), version=version)
+
+    def _map_snapshot(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        with self.lock:
+            ids, pts, conf = self.recon.map_points()
+            return self.publisher.map_version, ids.astype(np.uint64), pts, conf
+
+    def _trajectory_rows(self) -> np.ndarray:
+        with self.lock:
+            return np.array(self.rows, dtype=np.float64).reshape(-1, 8)
+
+    # --- outputs ---------------------------------------------------------------------------
+
+    def counts(self, compute_s: float | None = None) -> dict[str, Any]:
+        """What the status heartbeat and the summary report."""
+        wall = time.perf_counter() - self._wall0
+        lat = np.array(self.latency_ms) if self.latency_ms else np.zeros(1)
+        return {
+            "events": int(self.events),
+            "windows": len(self.rows),
+            "keyframes": len(self.recon.keyframes) or (1 if self.rows else 0),
+            "dropped_windows": int(self.queue.dropped),
+            "map_points": 0 if self.recon.fmap is None else len(self.recon.fmap),
+            "stream_s": float(self.stream_s),
+            "wall_s": float(wall),
+            "realtime_factor": float(self.stream_s / wall) if wall > 0 else 0.0,
+            "latency_ms_p50": float(np.percentile(lat, 50)),
+            "latency_ms_p95": float(np.percentile(lat, 95)),
+        }
+
+    def flush(self) -> dict[str, Any]:
+        """Write every output file atomically for what was processed so far."""
+        with self.lock:
+            rows = np.array(self.rows, dtype=np.float64).reshape(-1, 8)
+            states = self.recon.keyframe_states()
+            _, pts, conf = self.recon.map_points()
+            current = self.recon.current
+        outputs.write_trajectory(self.out / outputs.TRAJECTORY, rows)
+        outputs.write_keyframes(self.out / outputs.KEYFRAMES, self._keyframe_arrays(states, current))
+        outputs.write_map(self.out / outputs.MAP, pts, conf)
+        summary = {
+            **self.counts(),
+            "skipped_windows": int(self.windower.stats.skipped),
+            "tracking": dict(self.recon.counts),
+            "interrupted": self.interrupted,
+            "live": self.settings.live,
+        }
+        outputs.write_summary(self.out / outputs.SUMMARY, summary)
+        return summary
+
+    def _keyframe_arrays(self, states: list, current: int) -> outputs.KeyframeArrays:
+        """Keyframes at the sensor's resolution on the undistorted grid (the contract)."""
+        sensor_K = self.sensor.K
+        W, H = self.sensor.width, self.sensor.height
+        t, T, depth, conf = [], [], [], []
+        for kf, t_s, S, d, c in states:
+            cached = self._depth_cache.get(kf)
+            if cached is None or kf == current:
+                z = d / S.s  # depth in the keyframe's own frame: independent of later pose changes
+                cached = (resample_to_sensor(z, self.voxelizer.grid, W, H),
+                          resample_to_sensor(c, self.voxelizer.grid, W, H))
+                if kf != current:
+                    self._depth_cache[kf] = cached
+            t.append(t_s)
+            T.append(S.T_wc)
+            depth.append(cached[0] * S.s)
+            conf.append(cached[1])
+        empty = np.zeros((0, H, W), np.float32)
+        return outputs.KeyframeArrays(
+            np.array(t, dtype=np.float64), np.array(T).reshape(-1, 4, 4), sensor_K,
+            np.array(depth, np.float32) if depth else empty, np.array(conf, np.float32) if conf else empty,
+        )
+
+
+def resample_to_sensor(image: np.ndarray, grid: GridFit, width: int, height: int) -> np.ndarray:
+    """A model-grid image sampled at every pixel of the undistorted ``width x height`` sensor
+    image (bilinear; 0 where the grid's centre crop does not cover the sensor)."""
+    from scipy.ndimage import map_coordinates
+
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    gu, gv = grid.apply(u, v)
+    out = map_coordinates(np.asarray(image, dtype=np.float32), [gv, gu], order=1, mode="constant", cval=0.0)
+    inside = (gu >= -0.5) & (gu <= grid.width - 0.5) & (gv >= -0.5) & (gv <= grid.height - 0.5)
+    return np.where(inside, out, 0.0).astype(np.float32)
+
