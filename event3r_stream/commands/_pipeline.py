@@ -1,0 +1,146 @@
+"""What ``run``, ``live`` and ``demo`` share: flags, building the runner, the progress and summary."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Any, Iterable
+
+from tqdm import tqdm
+
+from ..camera import Camera
+from ..config import load_config
+from ..errors import InputError
+from ..events import Events
+from ..io.transport import add_zenoh_arguments, open_session, run_publisher, session_config
+from ..pipeline import Reconstruction, TrackingConfig
+from ..runner import Runner, RunSettings
+from ..voxel import Voxelizer
+from ..windowing import Windower
+
+
+def add_pipeline_arguments(p: argparse.ArgumentParser, out_default: str | None = None) -> None:
+    """Flags of every command that runs the pipeline."""
+    p.add_argument("--out", type=Path, required=out_default is None, default=out_default, metavar="DIR",
+                   help="output folder: trajectory.tum, keyframes.h5, map.ply, summary.json")
+    p.add_argument("--config", default="default", metavar="NAME|FILE",
+                   help="pipeline config (configs/pipeline/NAME.toml or a TOML file)")
+    p.add_argument("--checkpoint", metavar="PATH", help="model checkpoint (default: the shipped one)")
+    p.add_argument("--device", metavar="DEV", help="torch device: auto, cpu, cuda, cuda:1 ...")
+    p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads")
+    p.add_argument("--window-ms", type=float, metavar="MS", help="window length (default 50)")
+    p.add_argument("--stride-ms", type=float, metavar="MS", help="window stride (default: the window length)")
+    p.add_argument("--zenoh", action=argparse.BooleanOptionalAction, default=True,
+                   help="publish poses, keyframes and the map over zenoh (default on, loopback)")
+    add_zenoh_arguments(p)
+
+
+def pipeline_config(args: argparse.Namespace) -> dict[str, Any]:
+    """The pipeline config with the command-line overrides applied."""
+    cfg = load_config("pipeline", args.config)
+    window, model = dict(cfg.get("window", {})), dict(cfg.get("model", {}))
+    if args.window_ms is not None:
+        window["dt_ms"] = args.window_ms
+    if args.stride_ms is not None:
+        window["stride_ms"] = args.stride_ms
+    elif args.window_ms is not None:
+        window["stride_ms"] = args.window_ms
+    for key in ("checkpoint", "device", "threads"):
+        if getattr(args, key) is not None:
+            model[key] = getattr(args, key)
+    if window.get("dt_ms", 50.0) <= 0 or window.get("stride_ms", 50.0) <= 0:
+        raise InputError("--window-ms/--stride-ms", "window length and stride must be positive")
+    return {**cfg, "window": window, "model": model}
+
+
+def load_model(cfg: dict[str, Any]):
+    """The predictor named by ``[model]`` (the shipped checkpoint unless a path is given)."""
+    import torch
+
+    from ..model.checkpoint import shipped_checkpoint
+    from ..model.predictor import Predictor
+
+    model = cfg.get("model", {})
+    threads = int(model.get("threads", 0))
+    if threads > 0:
+        torch.set_num_threads(threads)
+    name = str(model.get("checkpoint", "default"))
+    path = shipped_checkpoint() if name == "default" else Path(name)
+    return Predictor.from_checkpoint(path, device=model.get("device", "auto"))
+
+
+def build_runner(
+    cfg: dict[str, Any],
+    camera: Camera,
+    out_dir: Path,
+    *,
+    live: bool,
+    rectify_map=None,
+    publisher=None,
+    predictor=None,
+    progress=None,
+) -> Runner:
+    """The runner for one sensor: voxelizer at the model's grid, windower, reconstruction."""
+    predictor = predictor if predictor is not None else load_model(cfg)
+    mc = predictor.config
+    vox = Voxelizer(camera, bins=mc.bins, size=(mc.width, mc.height), rectify_map=rectify_map)
+    w = cfg.get("window", {})
+    windower = Windower(dt_us=int(round(w.get("dt_ms", 50.0) * 1000)),
+                        stride_us=int(round(w.get("stride_ms", w.get("dt_ms", 50.0)) * 1000)),
+                        min_events=int(w.get("min_events", 1)))
+    recon = Reconstruction(predictor, vox.grid_camera.K, (mc.width, mc.height), TrackingConfig.from_dict(cfg))
+    run = cfg.get("run", {})
+    settings = RunSettings(live=live, queue_size=int(run.get("queue_size", 4)),
+                           flush_s=float(run.get("flush_s", 5.0)), delta_every=int(run.get("delta_every", 1)))
+    return Runner(recon, vox, windower, out_dir, settings, publisher=publisher, progress=progress)
+
+
+def execute(
+    args: argparse.Namespace,
+    cfg: dict[str, Any],
+    camera: Camera,
+    chunks: Iterable[Events],
+    *,
+    live: bool,
+    total_s: float | None = None,
+    rectify_map=None,
+    predictor=None,
+    session=None,
+) -> dict[str, Any]:
+    """Run the pipeline over ``chunks`` with a progress bar and zenoh (unless ``--no-zenoh``);
+    prints and returns the summary. ``session``: an open zenoh session to publish on."""
+    with ExitStack() as stack:
+        publisher = None
+        if args.zenoh:
+            if session is None:
+                session = open_session(session_config(args))
+                stack.callback(session.close)
+            publisher = run_publisher(session, args)
+        bar = stack.enter_context(tqdm(total=total_s, unit="s", desc="stream", file=sys.stderr, disable=None,
+                                       bar_format="{l_bar}{bar}| {n:.1f}/{total_fmt} s [{elapsed}<{remaining}]"))
+
+        def progress(windows: int, stream_s: float) -> None:
+            bar.n = stream_s
+            bar.set_postfix(windows=windows, refresh=False)
+            bar.update(0)
+
+        runner = build_runner(cfg, camera, args.out, live=live, rectify_map=rectify_map,
+                              publisher=publisher, predictor=predictor, progress=progress)
+        try:
+            summary = runner.run(chunks)
+        finally:
+            bar.close()
+            print_summary(runner.counts(), runner, args.out)
+    return summary
+
+
+def print_summary(counts: dict[str, Any], runner: Runner, out: Path) -> None:
+    """The closing lines of every pipeline command."""
+    c = counts
+    print(f"{c['windows']} windows ({c['dropped_windows']} dropped, {runner.windower.stats.skipped} skipped), "
+          f"{c['keyframes']} keyframes, {c['map_points']} map points, {c['events']} events")
+    print(f"{c['stream_s']:.2f} s of events in {c['wall_s']:.2f} s: realtime factor {c['realtime_factor']:.2f}, "
+          f"latency p50 {c['latency_ms_p50']:.1f} ms, p95 {c['latency_ms_p95']:.1f} ms")
+    print(f"outputs in {out}/ (trajectory.tum, keyframes.h5, map.ply, summary.json)")

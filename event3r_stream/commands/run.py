@@ -1,0 +1,35 @@
+"""``event3r-stream run INPUT --out DIR``: offline reconstruction of a recording (no window dropped)."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..camera import Camera
+from ..io import open_recording
+from ..io.sources import replay
+from ._pipeline import add_pipeline_arguments, execute, pipeline_config
+
+HELP = "reconstruct a recording: trajectory.tum, keyframes.h5, map.ply, summary.json in --out"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", help="event recording (any supported format; see docs/formats.md)")
+    p.add_argument("--format", help="read INPUT as this format instead of detecting it")
+    p.add_argument("--start", type=float, metavar="S", help="first second to process (input time base)")
+    p.add_argument("--end", type=float, metavar="S", help="last second to process (input time base)")
+    p.add_argument("--realtime", action="store_true", help="replay at real-time speed instead of as fast as possible")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X", help="with --realtime: replay X times real time")
+    add_pipeline_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = pipeline_config(args)
+    with open_recording(args.input, args.format) as rec:
+        camera = rec.camera or Camera.default_for(*rec.sensor_size)
+        t_first, t_last = rec.time_range()
+        t0 = t_first if args.start is None else int(round(args.start * 1e6))
+        t1 = t_last + 1 if args.end is None else int(round(args.end * 1e6))
+        chunks = replay(rec, t0, t1, speed=args.speed if args.realtime else None)
+        execute(args, cfg, camera, chunks, live=False, total_s=max(t1 - max(t0, t_first), 0) * 1e-6,
+                          rectify_map=getattr(rec, "rectify_map", None))
+    return 0
