@@ -249,8 +249,35 @@ _GENERATORS = {
 }
 
 
+def _atlas_coords(tex, u, v, lod, cst):
+    """Normalized atlas coordinates ``(1, 2, N, 2)`` of both mip levels around ``lod``, and the blend."""
+    S, levels, W, H = cst[0], cst[1], cst[2], cst[3]
+    lod = lod.clamp(min=0).minimum(levels - 1.001)
+    l0 = lod.floor()
+    scale = torch.exp2(-l0)
+    out = []
+    for k in range(2):
+        s = S * scale
+        xu, yv = u * scale, v * scale
+        x = xu - torch.floor(xu / s) * s + (tex * (S + 2) + 1)  # periodic wrap, then the tile's column
+        y = yv - torch.floor(yv / s) * s + (2 * S + 1 + 2 * (l0 + k) - 2 * s)  # the level's row
+        out.append(torch.stack([x * (2.0 / W) - 1, y * (2.0 / H) - 1], dim=-1))
+        scale = scale * 0.5
+    return torch.stack(out)[None], lod - l0
+
+
+@lru_cache(maxsize=1)
+def _compiled_coords():
+    return torch.compile(_atlas_coords, dynamic=True)
+
+
 class TextureBank:
-    """Textures and their mip pyramids in one flat tensor, sampled with trilinear filtering."""
+    """Textures and their mip pyramids packed in one atlas, sampled with trilinear filtering.
+
+    Texture ``k``'s level ``l`` (size ``s = S >> l``) sits at column ``k (S + 2)`` and row
+    ``2S - 2s + 2l`` with a one-texel wrapped border, so bilinear lookups by ``grid_sample``
+    tile seamlessly and the position of any level follows from arithmetic alone.
+    """
 
     def __init__(self, images: list[np.ndarray], device: torch.device | str = "cpu"):
         sizes = {img.shape for img in images}
@@ -261,12 +288,13 @@ class TextureBank:
             raise ValueError(f"texture size must be a square power of two, got {images[0].shape}")
         self.size = size
         self.levels = int(np.log2(size)) + 1
-        pyramids = [_pyramid(torch.from_numpy(np.asarray(img, dtype=np.float32))) for img in images]
-        self.level_offset = np.concatenate([[0], np.cumsum([(size >> l) ** 2 for l in range(self.levels)])])
-        self.per_texture = int(self.level_offset[-1])
-        self.flat = torch.cat([torch.cat([lvl.ravel() for lvl in pyr]) for pyr in pyramids]).to(device)
-        self._level_offset_t = torch.as_tensor(self.level_offset[:-1], dtype=torch.long, device=device)
-        self._level_size_t = torch.as_tensor([size >> l for l in range(self.levels)], dtype=torch.long, device=device)
+        atlas = np.zeros((2 * size + 2 * self.levels, len(images) * (size + 2)), dtype=np.float32)
+        for k, img in enumerate(images):
+            for level, data in enumerate(_pyramid(np.asarray(img, dtype=np.float32))):
+                s = size >> level
+                y0 = 2 * size - 2 * s + 2 * level
+                atlas[y0 : y0 + s + 2, k * (size + 2) : k * (size + 2) + s + 2] = np.pad(data, 1, mode="wrap")
+        self.atlas = torch.from_numpy(atlas).to(device)[None, None]
 
     @classmethod
     def from_specs(cls, specs: list[TextureSpec], device: torch.device | str = "cpu",
@@ -275,40 +303,23 @@ class TextureBank:
 
     def sample(self, tex: torch.Tensor, u: torch.Tensor, v: torch.Tensor, lod: torch.Tensor) -> torch.Tensor:
         """Texture values at level-0 texel coordinates ``(u, v)`` (periodic), level of detail ``lod``."""
-        lod = lod.clamp(0, self.levels - 1)
-        l0 = lod.floor().long().clamp(max=self.levels - 2) if self.levels > 1 else lod.long()
-        frac = (lod - l0).clamp(0, 1)
-        base = tex.long() * self.per_texture
-        a = self._bilinear(base, l0, u, v)
-        if self.levels == 1:
-            return a
-        b = self._bilinear(base, l0 + 1, u, v)
-        return a + (b - a) * frac
+        _, _, H, W = self.atlas.shape
+        grid, frac = self._coords(tex.reshape(-1), u.reshape(-1), v.reshape(-1), lod.reshape(-1),
+                                  torch.tensor([self.size, self.levels, W, H], dtype=u.dtype, device=u.device))
+        both = torch.nn.functional.grid_sample(self.atlas, grid, mode="bilinear", padding_mode="border",
+                                               align_corners=False).view(2, -1)
+        return torch.lerp(both[0], both[1], frac).view(u.shape)
 
-    def _bilinear(self, base, level, u, v):
-        s = self._level_size_t[level]
-        scale = torch.exp2(-level.to(u.dtype))
-        x = u * scale - 0.5
-        y = v * scale - 0.5
-        x0f, y0f = x.floor(), y.floor()
-        fx, fy = x - x0f, y - y0f
-        x0 = torch.remainder(x0f.long(), s)
-        y0 = torch.remainder(y0f.long(), s)
-        x1 = torch.remainder(x0 + 1, s)
-        y1 = torch.remainder(y0 + 1, s)
-        off = base + self._level_offset_t[level]
-        flat = self.flat
-        v00 = flat[off + y0 * s + x0]
-        v01 = flat[off + y0 * s + x1]
-        v10 = flat[off + y1 * s + x0]
-        v11 = flat[off + y1 * s + x1]
-        top = v00 + (v01 - v00) * fx
-        bot = v10 + (v11 - v10) * fx
-        return top + (bot - top) * fy
+    def compile(self) -> None:
+        """Use ``torch.compile`` for the coordinate arithmetic (CPU: several times faster)."""
+        self._coords = _compiled_coords()
+
+    _coords = staticmethod(_atlas_coords)
 
 
-def _pyramid(img: torch.Tensor) -> list[torch.Tensor]:
+def _pyramid(img: np.ndarray) -> list[np.ndarray]:
     levels = [img]
     while levels[-1].shape[0] > 1:
-        levels.append(torch.nn.functional.avg_pool2d(levels[-1][None, None], 2)[0, 0])
+        a = levels[-1]
+        levels.append(0.25 * (a[0::2, 0::2] + a[1::2, 0::2] + a[0::2, 1::2] + a[1::2, 1::2]))
     return levels
