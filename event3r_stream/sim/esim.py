@@ -83,7 +83,8 @@ def random_config(rng: np.random.Generator) -> SensorConfig:
         shot_rate_hz=float(np.exp(rng.uniform(np.log(0.005), np.log(1.0)))),
         leak_rate_hz=float(np.exp(rng.uniform(np.log(0.005), np.log(0.5)))),
         hot_fraction=float(rng.choice([0.0, 1e-4, 5e-4])),
-        max_flow_px=1.0,
+        max_flow_px=1.0,  # 1 sensor pixel is under half a model-grid cell
+        base_rate_hz=250.0,
     )
     if rng.random() < 0.15:
         cfg = replace(cfg, exposure=float(rng.uniform(0.02, 0.2)), lowpass_hz=float(rng.uniform(100, 500)),
@@ -95,7 +96,7 @@ class EventSimulator:
     """Simulates one sensor moving along a trajectory; call :meth:`run` on consecutive spans."""
 
     def __init__(self, renderer: Renderer, trajectory: Trajectory, config: SensorConfig = SensorConfig(),
-                 seed: int = 0, batch: int = 16):
+                 seed: int = 0, batch: int = 32):
         self.renderer, self.trajectory, self.config = renderer, trajectory, config
         self.batch = int(batch)
         H, W = renderer.shape

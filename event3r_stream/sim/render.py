@@ -30,6 +30,7 @@ from .scenes import Primitive, Scene
 from .textures import TextureBank
 
 _EPS = 1e-4
+BATCH = 8  # frames per call of the compiled kernels
 _LOD_BIAS = 0.5  # a little blur: lenses and pixels integrate, they do not point-sample
 _SKY_TILES = 4.0  # sky texture repeats per full turn of azimuth
 _KIND_CODE = {"box": 0, "inside_box": 0, "sphere": 1, "cylinder": 2, "rect": 3}
@@ -78,8 +79,25 @@ class Renderer:
         return self.camera.height, self.camera.width
 
     def render(self, T_wc: np.ndarray, intensity: bool = True) -> Frames:
-        """Render ``(B,4,4)`` camera-to-world poses (numpy, float64)."""
+        """Render ``(B,4,4)`` camera-to-world poses (numpy, float64).
+
+        Compiled kernels see batches of exactly ``BATCH`` frames (the last one padded), so that
+        shapes stay stable and nothing recompiles.
+        """
         T_wc = np.asarray(T_wc, dtype=np.float64).reshape(-1, 4, 4)
+        n = len(T_wc)
+        if n != BATCH and self.kernels is not kernels(False):
+            parts = []
+            for i in range(0, n, BATCH):
+                chunk = T_wc[i : i + BATCH]
+                pad = np.concatenate([chunk, np.repeat(chunk[-1:], BATCH - len(chunk), axis=0)])
+                parts.append((self._render(pad, intensity), len(chunk)))
+            depth = torch.cat([f.depth[:k] for f, k in parts])
+            image = torch.cat([f.intensity[:k] for f, k in parts]) if intensity else None
+            return Frames(depth, image)
+        return self._render(T_wc, intensity)
+
+    def _render(self, T_wc: np.ndarray, intensity: bool) -> Frames:
         B, (H, W) = len(T_wc), self.shape
         dev = self.device
         R_wc = torch.as_tensor(T_wc[:, :3, :3], dtype=torch.float32, device=dev)

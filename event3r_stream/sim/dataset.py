@@ -1,0 +1,227 @@
+"""Training pairs from banks of simulated windows: voxel grids and ground-truth pointmaps.
+
+:class:`PairDataset` forms pairs ``(i, j)`` of windows of one sequence whose centre times are at
+most ``max_baseline_s`` apart and whose covisibility is at least ``min_overlap``, and returns per
+sample the dict of ARCHITECTURE.md "Internal interfaces"::
+
+    vox1, vox2      (T, H, W) float32
+    pts1            (H, W, 3) view 1's points in view 1's frame
+    pts2            (H, W, 3) view 2's points in view 1's frame
+    valid1, valid2  (H, W) bool
+    depth1, depth2  (H, W) float32, each in its own view's frame
+    K               (3, 3) model-grid intrinsics
+    T_12            (4, 4) view 2 camera -> view 1 camera
+
+(``labeled=False`` gives ``vox1``, ``vox2`` only, for MBM pretraining.) Pointmaps are computed on
+the fly from depth, ``K`` and the poses. Augmentations keep the geometry right: swapping the
+views, a horizontal flip (x negated: ``K``'s ``cx`` mirrored and the relative pose conjugated by
+``diag(-1, 1, 1, 1)``), polarity flip, time reversal (bins reversed, polarity negated), and
+voxel-level event dropout and noise.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..voxel import normalize_voxels
+from .shards import Bank
+
+_FLIP = np.diag([-1.0, 1.0, 1.0, 1.0])
+
+
+class _ShardReader:
+    """Lazy, per-process HDF5 handles (safe with DataLoader workers, which fork or spawn)."""
+
+    def __init__(self, paths: list[Path]):
+        self.paths = paths
+        self._files: dict[int, h5py.File] = {}
+        self._pid = os.getpid()
+
+    def group(self, shard: int, name: str) -> h5py.Group:
+        if os.getpid() != self._pid:
+            self._files, self._pid = {}, os.getpid()
+        f = self._files.get(shard)
+        if f is None:
+            f = self._files[shard] = h5py.File(self.paths[shard], "r")
+        return f[name]
+
+    def __getstate__(self) -> dict:
+        return {"paths": self.paths, "_files": {}, "_pid": -1}
+
+
+class PairDataset(torch.utils.data.Dataset):
+    """Pairs of windows within simulated sequences, from shards (``make-dataset``) or banks."""
+
+    def __init__(
+        self,
+        source: str | Path | list[Bank],
+        labeled: bool = True,
+        augment: bool = True,
+        min_overlap: float = 0.3,
+        max_baseline_s: float = 1.0,
+        min_events: int = 200,
+        normalize: str = "none",
+        split: str = "all",
+        holdout_fraction: float = 0.05,
+        seed: int = 0,
+    ):
+        """``source``: a ``make-dataset`` folder, one shard file, or a list of in-memory banks.
+
+        ``split`` is ``all``, ``train`` or ``holdout`` (a fixed ``holdout_fraction`` of the
+        sequences, chosen by name). ``normalize`` is the Voxelizer's (``none`` or ``nonzero``).
+        """
+        if split not in ("all", "train", "holdout"):
+            raise ValueError(f"split must be all, train or holdout, got {split!r}")
+        if normalize not in ("none", "nonzero"):
+            raise ValueError(f"normalize must be none or nonzero, got {normalize!r}")
+        self.labeled, self.augment, self.normalize, self.seed = labeled, augment, normalize, seed
+        self.epoch = 0
+        self._banks: list[Bank] | None = None
+        self._reader: _ShardReader | None = None
+        entries = []  # (bank or shard index, group name, meta)
+        if isinstance(source, (list, tuple)):
+            self._banks = list(source)
+            entries = [(k, b.name, b) for k, b in enumerate(self._banks)]
+        else:
+            paths = _shard_paths(Path(source))
+            self._reader = _ShardReader(paths)
+            for k, path in enumerate(paths):
+                try:
+                    with h5py.File(path, "r") as f:
+                        for name, g in f.items():
+                            entries.append((k, name, _Meta(g["t"][()], g["events"][()], g["overlap"][()],
+                                                           g["T_wc"][()], g["K"][()])))
+                except (OSError, KeyError) as exc:
+                    raise InputError(path, f"not a readable bank shard ({exc})") from None
+        pairs, self._meta = [], []
+        for k, name, meta in entries:
+            if split != "all" and (_holdout(name, holdout_fraction) != (split == "holdout")):
+                continue
+            s = len(self._meta)
+            self._meta.append((k, name, np.asarray(meta.T_wc), np.asarray(meta.K, dtype=np.float64)))
+            ok_events = np.asarray(meta.events) >= min_events
+            t = np.asarray(meta.t)
+            for i in range(len(t)):
+                for j in range(i + 1, len(t)):
+                    if (ok_events[i] and ok_events[j] and t[j] - t[i] <= max_baseline_s + 1e-9
+                            and float(meta.overlap[i, j]) >= min_overlap):
+                        pairs.append((s, i, j))
+        self.pairs = np.array(pairs, dtype=np.int64).reshape(-1, 3)
+
+    @classmethod
+    def from_banks(cls, banks: list[Bank], **kwargs) -> "PairDataset":
+        return cls(banks, **kwargs)
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Change the augmentation draws (they are a function of seed, epoch and index)."""
+        self.epoch = int(epoch)
+
+    def baselines(self) -> np.ndarray:
+        """Translation between the two views of every pair (metres), for reporting the spread."""
+        out = np.empty(len(self.pairs))
+        for n, (s, i, j) in enumerate(self.pairs):
+            T = self._meta[s][2]
+            out[n] = np.linalg.norm(T[i, :3, 3] - T[j, :3, 3])
+        return out
+
+    def _window(self, s: int, i: int, what: str) -> np.ndarray:
+        k, name = self._meta[s][:2]
+        if self._banks is not None:
+            return getattr(self._banks[k], what)[i]
+        return self._reader.group(k, name)[what][i]
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        s, i, j = (int(v) for v in self.pairs[index])
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        if self.augment and rng.random() < 0.5:
+            i, j = j, i
+        vox1 = self._window(s, i, "vox").astype(np.float32)
+        vox2 = self._window(s, j, "vox").astype(np.float32)
+        flip = self.augment and rng.random() < 0.5
+        if self.augment:
+            sign = -1.0 if rng.random() < 0.5 else 1.0  # polarity flip
+            if rng.random() < 0.5:  # time reversal: bins reversed, polarity negated
+                vox1, vox2, sign = vox1[::-1], vox2[::-1], -sign
+            vox1, vox2 = _dropout_noise(vox1 * sign, rng), _dropout_noise(vox2 * sign, rng)
+        if flip:
+            vox1, vox2 = vox1[..., ::-1], vox2[..., ::-1]
+        if self.normalize == "nonzero":
+            vox1, vox2 = normalize_voxels(vox1), normalize_voxels(vox2)
+        out = {"vox1": torch.from_numpy(np.ascontiguousarray(vox1)),
+               "vox2": torch.from_numpy(np.ascontiguousarray(vox2))}
+        if not self.labeled:
+            return out
+        T_wc, K = self._meta[s][2], self._meta[s][3].copy()
+        d1 = self._window(s, i, "depth").astype(np.float32)
+        d2 = self._window(s, j, "depth").astype(np.float32)
+        T_12 = np.linalg.inv(T_wc[i]) @ T_wc[j]
+        if flip:
+            d1, d2 = d1[:, ::-1], d2[:, ::-1]
+            K[0, 2] = d1.shape[1] - 1 - K[0, 2]
+            T_12 = _FLIP @ T_12 @ _FLIP
+        out.update(pair_geometry(d1, d2, K, T_12))
+        return out
+
+
+def pair_geometry(depth1: np.ndarray, depth2: np.ndarray, K: np.ndarray, T_12: np.ndarray) -> dict[str, torch.Tensor]:
+    """Ground truth of a pair: pointmaps of both views in view 1's frame, masks, K, T_12."""
+    pts1 = backproject(depth1, K)
+    pts2 = backproject(depth2, K) @ T_12[:3, :3].T.astype(np.float32) + T_12[:3, 3].astype(np.float32)
+    valid1, valid2 = depth1 > 0, depth2 > 0
+    pts2[~valid2] = 0
+    return {
+        "pts1": torch.from_numpy(pts1), "pts2": torch.from_numpy(np.ascontiguousarray(pts2, dtype=np.float32)),
+        "valid1": torch.from_numpy(valid1), "valid2": torch.from_numpy(valid2),
+        "depth1": torch.from_numpy(np.ascontiguousarray(depth1)),
+        "depth2": torch.from_numpy(np.ascontiguousarray(depth2)),
+        "K": torch.from_numpy(K.astype(np.float32)), "T_12": torch.from_numpy(T_12.astype(np.float32)),
+    }
+
+
+def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``(H, W, 3)`` camera-frame points of a z-depth map (0 where depth is 0)."""
+    H, W = depth.shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    x = (u - np.float32(K[0, 2])) / np.float32(K[0, 0])
+    y = (v - np.float32(K[1, 2])) / np.float32(K[1, 1])
+    return np.stack([x * depth, y * depth, depth], axis=-1).astype(np.float32)
+
+
+def _dropout_noise(vox: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Drop a random fraction (0-20%) of voxel cells and add sparse noise (0-0.5% of cells)."""
+    drop = rng.uniform(0.0, 0.2)
+    out = vox * (rng.random(vox.shape, dtype=np.float32) >= drop)
+    noise = rng.uniform(0.0, 0.005)
+    hit = rng.random(vox.shape, dtype=np.float32) < noise
+    return out + hit * rng.choice(np.array([-1.0, 1.0], dtype=np.float32), vox.shape)
+
+
+class _Meta:
+    def __init__(self, t, events, overlap, T_wc, K):
+        self.t, self.events, self.overlap, self.T_wc, self.K = t, events, overlap, T_wc, K
+
+
+def _holdout(name: str, fraction: float) -> bool:
+    import zlib
+
+    return (zlib.crc32(name.encode()) % 10000) < fraction * 10000
+
+
+def _shard_paths(source: Path) -> list[Path]:
+    if source.is_file():
+        return [source]
+    if not source.is_dir():
+        raise InputError(source, "no such shard file or dataset folder")
+    paths = sorted(source.glob("shard_*.h5"))
+    if not paths:
+        raise InputError(source, "holds no shard_*.h5 files (make them with event3r-stream make-dataset)")
+    return paths
