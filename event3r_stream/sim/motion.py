@@ -170,7 +170,7 @@ def make_trajectory(
         pos = _walk(rng, lo, hi, n_ctrl, path / (n_ctrl - 1))
         tgt = _walk(rng, llo, lhi, n_ctrl, max(rot_rate * duration / (n_ctrl - 1), 0.05) * 3.0)
         tgt[:, 2] = np.clip(tgt[:, 2], pos[:, 2] - 1.5, pos[:, 2] + 1.0)
-        return Trajectory(positions=pos, targets=tgt, angles=angles(n_ctrl, 0.05 * speed), **common)
+        return Trajectory(positions=pos, targets=_far(pos, tgt), angles=angles(n_ctrl, 0.05 * speed), **common)
     if kind == "orbit":
         radius = 0.45 * min(hi[0] - lo[0], hi[1] - lo[1])
         c = (lo + hi) / 2
@@ -180,9 +180,9 @@ def make_trajectory(
         pos = np.stack([c[0] + radius * np.cos(a), c[1] + radius * np.sin(a),
                         np.full(n_ctrl, c[2]) + rng.uniform(-0.2, 0.2, n_ctrl) * (hi[2] - lo[2])], axis=1)
         pos = np.clip(pos, lo, hi)
-        tgt = centre + rng.normal(0, 0.1, (n_ctrl, 3)) * (lhi - llo)
+        tgt = centre + rng.normal(0, 0.05, (n_ctrl, 3)) * (lhi - llo)
         tgt[:, 2] = np.clip(tgt[:, 2], pos[:, 2] - 1.5, pos[:, 2] + 0.5)
-        return Trajectory(positions=pos, targets=tgt, **common)
+        return Trajectory(positions=pos, targets=_far(pos, tgt), **common)
     if kind == "forward":
         axis = int(np.argmax((hi - lo)[:2]))
         sign = rng.choice([-1, 1])
@@ -228,6 +228,13 @@ def make_trajectory(
     tgt = np.repeat((centre + rng.normal(0, 0.1, 3) * (lhi - llo))[None], 4, axis=0)
     common.update(shake_pos=0.003 * max(shake, 4.0), shake_rot=np.radians(0.3) * max(shake, 4.0))
     return Trajectory(positions=pos, targets=tgt, **common)
+
+
+def _far(pos: np.ndarray, tgt: np.ndarray, min_dist: float = 1.0) -> np.ndarray:
+    """Look-at targets pushed to at least ``min_dist`` from the camera (no spinning on the spot)."""
+    d = tgt - pos
+    n = np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    return pos + d * np.maximum(1.0, min_dist / n)
 
 
 def _pauses(rng: np.random.Generator, duration: float, count: int) -> tuple[tuple[float, float], ...]:
