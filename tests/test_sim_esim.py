@@ -115,5 +115,5 @@ def test_adaptive_sampling_follows_motion():
     slow, fast = _sim(config, speed=0.2), _sim(config, speed=30.0)
     for sim in (slow, fast):
         sim.start(0.0)
-        sim.run(0.0, 0.05)
+        sim.run(0.0, 0.01)
     assert fast.samples > 2 * slow.samples
