@@ -34,15 +34,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, help="output .h5 file")
     p.add_argument("--validation-set", type=Path, metavar="DIR",
                    help="write every validation sequence to DIR/<name>.h5 instead")
+    p.add_argument("--figure", type=Path, metavar="PNG", help="also save a picture: events, depth, trajectory")
     p.add_argument("--list", action="store_true", help="list the catalogue and exit")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     p.add_argument("--compile", action="store_true", help="torch.compile the renderer (pays off on long runs)")
     p.add_argument("--jobs", type=int, default=2, help="processes for --validation-set (default 2)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: more oversubscribes a busy machine and runs slower)")
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
     from ..sim import catalogue
 
+    torch.set_num_threads(max(1, args.threads))
     if args.list:
         for name, spec in catalogue.CATALOGUE.items():
             w, h = spec.sensor
@@ -60,6 +66,10 @@ def run(args: argparse.Namespace) -> int:
     info = simulate_file(spec, args.out, args.device, compile=args.compile)
     print(f"wrote {info['path']}: {info['events']} events, {info['depth_maps']} depth maps, "
           f"{info['samples']} rendered samples")
+    if args.figure is not None:
+        from ..sim.figure import plot_sequence
+
+        print(f"wrote {plot_sequence(args.out, args.figure)}")
     return 0
 
 

@@ -107,7 +107,8 @@ def random_spec(seed: int, duration: float = 2.0, sensor: tuple[int, int] | None
     )
 
 
-DEMO = SequenceSpec("demo", scene="room", motion="handheld", seed=1, duration=3.0, speed=1.0, shake=1.0)
+DEMO = SequenceSpec("demo", scene="room", motion="handheld", seed=1, duration=2.5, speed=1.0, shake=1.0,
+                    config=SensorConfig(max_flow_px=1.0, base_rate_hz=250.0))
 
 _VAL = dict(families=VALIDATION_FAMILIES, duration=2.0)
 VALIDATION: tuple[SequenceSpec, ...] = (
