@@ -17,7 +17,7 @@ import torch
 
 from event3r_stream.sim.catalogue import SequenceSpec, build, random_spec
 from event3r_stream.sim.dataset import PairDataset
-from event3r_stream.sim.esim import EventSimulator, SensorConfig
+from event3r_stream.sim.esim import EventSimulator
 from event3r_stream.sim.render import Renderer
 from event3r_stream.sim.shards import simulate_bank, write_shard
 

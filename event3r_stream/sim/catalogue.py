@@ -111,20 +111,26 @@ DEMO = SequenceSpec("demo", scene="room", motion="handheld", seed=1, duration=2.
                     config=SensorConfig(max_flow_px=1.0, base_rate_hz=250.0))
 
 _VAL = dict(families=VALIDATION_FAMILIES, duration=2.0)
+_FAST = dict(max_flow_px=1.0, base_rate_hz=250.0)  # 1 sensor pixel is under half a model-grid cell
 VALIDATION: tuple[SequenceSpec, ...] = (
-    SequenceSpec("val_office_handheld", scene="room", motion="handheld", seed=9101, **_VAL),
+    SequenceSpec("val_office_handheld", scene="room", motion="handheld", seed=9101, config=SensorConfig(**_FAST),
+                 **_VAL),
     SequenceSpec("val_corridor_fast", scene="corridor", motion="forward", seed=9102, speed=3.0, shake=2.0,
-                 sensor=(346, 260), **_VAL),
-    SequenceSpec("val_street_slider", scene="outdoor", motion="slider", seed=9103, sensor=(346, 260), **_VAL),
+                 sensor=(346, 260), config=SensorConfig(**_FAST), **_VAL),
+    SequenceSpec("val_street_slider", scene="outdoor", motion="slider", seed=9103, sensor=(346, 260),
+                 config=SensorConfig(**_FAST), **_VAL),
     SequenceSpec("val_lowlight_room", scene="room", motion="orbit", seed=9104,
-                 config=SensorConfig.preset("lowlight"), **_VAL),
+                 config=SensorConfig.preset("lowlight", **_FAST), **_VAL),
     SequenceSpec("val_hdr_window", scene="room", motion="rotation", seed=9105, hdr=True, sensor=(346, 260),
-                 config=SensorConfig.preset("hdr"), **_VAL),
-    SequenceSpec("val_tabletop_closeup", scene="tabletop", motion="handheld", seed=9106, speed=0.7, **_VAL),
-    SequenceSpec("val_square_rotation", scene="outdoor", motion="rotation", seed=9107, speed=2.0, **_VAL),
+                 config=SensorConfig.preset("hdr", **_FAST), **_VAL),
+    SequenceSpec("val_tabletop_closeup", scene="tabletop", motion="handheld", seed=9106, speed=0.7,
+                 config=SensorConfig(**_FAST), **_VAL),
+    SequenceSpec("val_square_rotation", scene="outdoor", motion="rotation", seed=9107, speed=2.0,
+                 config=SensorConfig(**_FAST), **_VAL),
     SequenceSpec("val_hall_shake", scene="clutter", motion="shake", seed=9108, shake=4.0, sensor=(346, 260),
-                 dist=(-0.25, 0.05, 0.0, 0.0, 0.0), config=SensorConfig.preset("noisy"), **_VAL),
-    SequenceSpec("val_gallery_pauses", scene="room", motion="handheld", seed=9109, pauses=2, **_VAL),
+                 dist=(-0.25, 0.05, 0.0, 0.0, 0.0), config=SensorConfig.preset("noisy", **_FAST), **_VAL),
+    SequenceSpec("val_gallery_pauses", scene="room", motion="handheld", seed=9109, pauses=2,
+                 config=SensorConfig(**_FAST), **_VAL),
 )
 
 CATALOGUE: dict[str, SequenceSpec] = {s.name: s for s in (DEMO, *VALIDATION)}

@@ -114,10 +114,6 @@ class PairDataset(torch.utils.data.Dataset):
                         pairs.append((s, i, j))
         self.pairs = np.array(pairs, dtype=np.int64).reshape(-1, 3)
 
-    @classmethod
-    def from_banks(cls, banks: list[Bank], **kwargs) -> "PairDataset":
-        return cls(banks, **kwargs)
-
     def __len__(self) -> int:
         return len(self.pairs)
 

@@ -20,7 +20,7 @@ Noise events do not move references. Results are deterministic for a seed.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -67,9 +67,6 @@ class SensorConfig:
                           refractory_us=500.0),
         }[name]
         return cls(**(base | overrides))
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def random_config(rng: np.random.Generator) -> SensorConfig:

@@ -174,7 +174,7 @@ def make_trajectory(
     if kind == "orbit":
         radius = 0.45 * min(hi[0] - lo[0], hi[1] - lo[1])
         c = (lo + hi) / 2
-        sweep = rng.choice([-1, 1]) * min(path / max(radius, 1e-3), 2 * np.pi)
+        sweep = rng.choice([-1, 1]) * min(path / max(radius, 1e-3), 3 * rot_rate * duration, 2 * np.pi)
         a0 = rng.uniform(0, 2 * np.pi)
         a = a0 + sweep * np.linspace(0, 1, n_ctrl)
         pos = np.stack([c[0] + radius * np.cos(a), c[1] + radius * np.sin(a),

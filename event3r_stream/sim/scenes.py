@@ -107,10 +107,6 @@ class Scene:
     look_box: tuple[np.ndarray, np.ndarray] = (np.full(3, -5.0), np.full(3, 5.0))
     kind: str = "room"
 
-    def clearance(self, points: np.ndarray) -> float:
-        """Smallest distance from any of ``points`` to any surface."""
-        return float(min(p.distance(points).min() for p in self.primitives))
-
 
 # --- random building blocks --------------------------------------------------------------
 
