@@ -154,6 +154,22 @@ class Camera:
         v, u = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
         return self.undistort_pixels(np.stack([u, v], axis=-1)).astype(np.float32)
 
+    def distort_pixels(self, uv: np.ndarray) -> np.ndarray:
+        """Pixel coordinates of the ideal pinhole (same K) -> raw sensor pixel coordinates."""
+        return self._to_pixels(self.distort_normalized(self._to_normalized(np.asarray(uv, dtype=np.float64))))
+
+    def sample_raw(self, image: np.ndarray, grid: "GridFit") -> np.ndarray:
+        """A raw-sensor image (e.g. ground-truth depth rendered through the lens) resampled onto
+        an undistorted grid fitted by :meth:`fit` (nearest pixel, so depth edges stay sharp;
+        NaN where the grid sees outside the sensor)."""
+        vg, ug = np.mgrid[0 : grid.height, 0 : grid.width].astype(np.float64)
+        raw = self.distort_pixels(np.stack(grid.inverse(ug, vg), axis=-1))
+        ui, vi = np.rint(raw[..., 0]), np.rint(raw[..., 1])
+        ok = (ui >= 0) & (ui < self.width) & (vi >= 0) & (vi < self.height)
+        out = np.full((grid.height, grid.width), np.nan, dtype=np.float32)
+        out[ok] = np.asarray(image)[vi[ok].astype(np.int64), ui[ok].astype(np.int64)]
+        return out
+
     def _to_normalized(self, uv: np.ndarray) -> np.ndarray:
         return np.stack([(uv[..., 0] - self.cx) / self.fx, (uv[..., 1] - self.cy) / self.fy], axis=-1)
 
@@ -202,6 +218,10 @@ class GridFit:
     def apply(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Source pixel coordinates -> grid pixel coordinates (continuous)."""
         return (u + 0.5) * self.scale - self.offset_x - 0.5, (v + 0.5) * self.scale - self.offset_y - 0.5
+
+    def inverse(self, ug: np.ndarray, vg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Grid pixel coordinates -> source pixel coordinates (the inverse of :meth:`apply`)."""
+        return (ug + 0.5 + self.offset_x) / self.scale - 0.5, (vg + 0.5 + self.offset_y) / self.scale - 0.5
 
 
 def _theta_d(theta: np.ndarray, k: np.ndarray) -> np.ndarray:

@@ -56,13 +56,28 @@ def mean_metrics(rows: list[dict[str, float]]) -> dict[str, float]:
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "pixels"} | {"frames": len(rows)}
 
 
-def _evo_trajectory(rows: np.ndarray):
+def evo_trajectory(rows: np.ndarray):
+    """An evo ``PoseTrajectory3D`` from ``(N, 8)`` TUM rows."""
     from evo.core.trajectory import PoseTrajectory3D
 
     rows = np.asarray(rows, dtype=np.float64)
     return PoseTrajectory3D(
         positions_xyz=rows[:, 1:4], orientations_quat_wxyz=rows[:, [7, 4, 5, 6]], timestamps=rows[:, 0]
     )
+
+
+def align(ref_rows: np.ndarray, est_rows: np.ndarray, max_diff: float = 0.01, correct_scale: bool = True):
+    """evo association and Sim(3) (or SE(3)) alignment of an estimate onto a reference.
+
+    Returns ``(ref, aligned, R, t, s)``: the associated evo trajectories (the estimate aligned,
+    a copy) and the alignment ``p -> s R p + t`` that maps estimate coordinates onto the reference.
+    """
+    from evo.core import sync
+
+    ref, est = sync.associate_trajectories(evo_trajectory(ref_rows), evo_trajectory(est_rows), max_diff=max_diff)
+    aligned = copy.deepcopy(est)
+    R, t, s = aligned.align(ref, correct_scale=correct_scale)
+    return ref, aligned, R, t, float(s)
 
 
 def trajectory_metrics(
@@ -72,19 +87,15 @@ def trajectory_metrics(
 
     ``max_diff`` is the largest timestamp difference (seconds) for associating poses.
     """
-    from evo.core import metrics, sync
+    from evo.core import metrics
 
-    ref, est = sync.associate_trajectories(
-        _evo_trajectory(ref_rows), _evo_trajectory(est_rows), max_diff=max_diff
-    )
-    aligned = copy.deepcopy(est)
-    _, _, scale = aligned.align(ref, correct_scale=correct_scale)
+    ref, aligned, _, _, scale = align(ref_rows, est_rows, max_diff, correct_scale)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((ref, aligned))
     out = {
         "ate_rmse": float(ape.get_statistic(metrics.StatisticsType.rmse)),
         "ate_mean": float(ape.get_statistic(metrics.StatisticsType.mean)),
-        "scale": float(scale),
+        "scale": scale,
         "matched": int(ref.num_poses),
         "path_length": float(ref.path_length),
     }

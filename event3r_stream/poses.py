@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 
 def tum_rows(t_s: np.ndarray, T_wc: np.ndarray) -> np.ndarray:
@@ -32,3 +32,18 @@ def format_tum(rows: np.ndarray) -> str:
         f"{r[0]:.6f} {r[1]:.9g} {r[2]:.9g} {r[3]:.9g} {r[4]:.9g} {r[5]:.9g} {r[6]:.9g} {r[7]:.9g}\n"
         for r in np.asarray(rows).reshape(-1, 8)
     )
+
+
+def interpolate(rows: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    """Poses ``(N, 4, 4)`` at times ``t_s`` from TUM rows: linear in position, slerp in rotation
+    (times outside the rows are clamped to the first or last pose)."""
+    rows = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
+    t = np.clip(np.atleast_1d(np.asarray(t_s, dtype=np.float64)), rows[0, 0], rows[-1, 0])
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    for k in range(3):
+        T[:, k, 3] = np.interp(t, rows[:, 0], rows[:, 1 + k])
+    if len(rows) == 1:
+        T[:, :3, :3] = Rotation.from_quat(rows[0, 4:8]).as_matrix()
+    else:
+        T[:, :3, :3] = Slerp(rows[:, 0], Rotation.from_quat(rows[:, 4:8]))(t).as_matrix()
+    return T

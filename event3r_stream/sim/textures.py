@@ -222,7 +222,8 @@ def _photo(rng, size):
         return _fractal(rng, size, 2.0)
     src = sources[int(rng.integers(len(sources)))]
     half = size // 2
-    crop = int(rng.integers(half, max(half + 1, min(src.shape) + 1)))
+    side = min(src.shape)
+    crop = int(rng.integers(min(half, side), side + 1))  # never larger than the source
     r0 = int(rng.integers(0, src.shape[0] - crop + 1))
     c0 = int(rng.integers(0, src.shape[1] - crop + 1))
     patch = _resize(src[r0 : r0 + crop, c0 : c0 + crop], half)
