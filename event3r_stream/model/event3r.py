@@ -185,7 +185,7 @@ class Event3R(nn.Module):
             raise ValueError(f"model {c.name!r} takes {c.bins} time bins, got {T}")
         if H % c.patch or W % c.patch:
             raise ValueError(f"input {W}x{H} is not a multiple of the patch size {c.patch}")
-        x = signed_log1p(vox) if c.input_transform == "log1p" else vox
+        x = self.prepare(vox)
         bins = te_map = None
         if self.temporal is not None:
             if keep_bins:
@@ -206,6 +206,10 @@ class Event3R(nn.Module):
         for blk in self.enc_blocks:
             tokens = blk(tokens, angles)
         return Encoded(self.enc_norm(tokens), grid, (H, W), skips, bins)
+
+    def prepare(self, vox: torch.Tensor) -> torch.Tensor:
+        """The input transform of the config applied to raw voxels (what the encoders see)."""
+        return signed_log1p(vox) if self.config.input_transform == "log1p" else vox
 
     # -- decoder and heads ---------------------------------------------------------------------
 
@@ -264,7 +268,7 @@ def _init_weights(m: nn.Module) -> None:
 def _init_depth_bias(head: nn.Module) -> None:
     """Start every pixel at positive z (a fronto-parallel guess) instead of at the origin."""
     last = head.proj if isinstance(head, LinearHead) else head.out
-    r2 = last.out_channels // 4
+    r2 = last.bias.shape[0] // 4
     with torch.no_grad():
         last.bias[2 * r2 : 3 * r2] = 1.0
 

@@ -72,6 +72,8 @@ class Predictor:
         if autocast is None:
             autocast = self.device.type == "cuda" and torch.cuda.is_bf16_supported()
         self.autocast = autocast
+        if self.device.type == "cpu":
+            torch.set_flush_denormal(True)  # denormal floats slow CPU kernels down many times
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device | None = "auto",

@@ -1,0 +1,51 @@
+"""DUSt3R's 3D regression loss: ``ConfLoss(Regr3D(L21, norm_mode='avg_dis'), alpha)``.
+
+Ground truth is in view 1's camera frame. Prediction and ground truth are each divided by their
+own mean point distance over the valid pixels of both views (per sample), so the loss does not
+see a global scale. The per-pixel error ``l`` is the Euclidean distance; with confidence ``C``
+each view contributes ``mean over valid pixels of (C*l - alpha*log C)``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def avg_dis_normalize(
+    pts1: torch.Tensor, pts2: torch.Tensor, valid1: torch.Tensor, valid2: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Divide both views' points ``(B,H,W,3)`` by the mean distance of the valid ones, per sample."""
+    d1 = pts1.norm(dim=-1) * valid1
+    d2 = pts2.norm(dim=-1) * valid2
+    count = valid1.flatten(1).sum(1) + valid2.flatten(1).sum(1)
+    factor = (d1.flatten(1).sum(1) + d2.flatten(1).sum(1)) / (count + 1e-8)
+    factor = factor.clamp(min=1e-8)[:, None, None, None]
+    return pts1 / factor, pts2 / factor
+
+
+def regr3d(
+    pred1: torch.Tensor, pred2: torch.Tensor, gt1: torch.Tensor, gt2: torch.Tensor,
+    valid1: torch.Tensor, valid2: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pixel L2 distances ``(B,H,W)`` of the normalized pointmaps (zero where invalid)."""
+    p1, p2 = avg_dis_normalize(pred1.float(), pred2.float(), valid1, valid2)
+    g1, g2 = avg_dis_normalize(gt1.float(), gt2.float(), valid1, valid2)
+    return (p1 - g1).norm(dim=-1) * valid1, (p2 - g2).norm(dim=-1) * valid2
+
+
+def conf_regr3d_loss(
+    out1: dict[str, torch.Tensor], out2: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
+    alpha: float = 0.2,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """DUSt3R's training loss of one batch and its parts (``regr``: unweighted mean distance)."""
+    v1, v2 = batch["valid1"].bool(), batch["valid2"].bool()
+    l1, l2 = regr3d(out1["pts3d"], out2["pts3d"], batch["pts1"], batch["pts2"], v1, v2)
+    total = l1.new_zeros(())
+    regr = l1.new_zeros(())
+    for err, out, valid in ((l1, out1, v1), (l2, out2, v2)):
+        conf = out["conf"].float()
+        e, c = err[valid], conf[valid]
+        if e.numel():
+            total = total + (c * e - alpha * c.log()).mean()
+            regr = regr + e.mean()
+    return total, {"regr": regr.detach()}
