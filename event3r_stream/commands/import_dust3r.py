@@ -30,12 +30,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--strict", action="store_true", help="fail on any shape mismatch")
 
 
+def load_weights_only(path: Path) -> object:
+    """``torch.load(weights_only=True)`` that also accepts the ``argparse.Namespace`` DUSt3R and
+    CroCo store their arguments in (it only holds attributes; nothing of it is evaluated)."""
+    safe = [argparse.Namespace]
+    scoped = getattr(torch.serialization, "safe_globals", None)  # torch >= 2.5
+    if scoped is None:
+        torch.serialization.add_safe_globals(safe)
+        return torch.load(path, map_location="cpu", weights_only=True)
+    with scoped(safe):
+        return torch.load(path, map_location="cpu", weights_only=True)
+
+
 def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     """The ``['model']`` state dict of a DUSt3R/CroCo checkpoint (or a bare state dict)."""
     if not path.is_file():
         raise InputError(path, "checkpoint not found")
     try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
+        data = load_weights_only(path)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure is bad input
         raise InputError(path, f"cannot be read with weights_only=True ({type(exc).__name__}: {exc})") from None
     state = data.get("model", data) if isinstance(data, dict) else None
@@ -45,8 +57,8 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
 
 
 def run(args: argparse.Namespace) -> int:
-    config = load_model_config(args.config)
     source = read_state_dict(args.checkpoint)
+    config = load_model_config(args.config)
     model = Event3R(config)
     target = {k: v.shape for k, v in model.state_dict().items()}
     mapped, report = map_dust3r_state(source, target)
