@@ -59,11 +59,13 @@ class Attention(nn.Module):
         """``query`` restricts the output to that one token (all tokens still serve as keys)."""
         B, N, C = x.shape
         qkv = self.qkv(x).view(B, N, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv[0], qkv[1], qkv[2]
+        v = qkv[2]
+        if pos is not None:  # q and k rotated in one call
+            q, k = apply_rope(qkv[:2].reshape(2 * B, self.heads, N, -1), pos).view(2, B, self.heads, N, -1)
+        else:
+            q, k = qkv[0], qkv[1]
         if query is not None:
             q = q[:, :, query : query + 1]
-        if pos is not None:
-            q, k = apply_rope(q, pos), apply_rope(k, pos)
         return self.proj(merge_heads(F.scaled_dot_product_attention(q, k, v)))
 
 

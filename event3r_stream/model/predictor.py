@@ -64,8 +64,13 @@ class PairPrediction:
 class Predictor:
     """An :class:`Event3R` in evaluation mode on one device."""
 
-    def __init__(self, model: Event3R, device: str | torch.device | None = "auto", autocast: bool | None = None):
-        """``autocast``: bf16 autocast (default: on CUDA with bf16 support, off on CPU)."""
+    def __init__(self, model: Event3R, device: str | torch.device | None = "auto", autocast: bool | None = None,
+                 compile: bool = False):
+        """``autocast``: bf16 autocast (default: on CUDA with bf16 support, off on CPU).
+
+        ``compile``: ``torch.compile`` the encoder and the pair decoder (on this CPU about 3x
+        faster per pair after a start-up compile of minutes; inductor caches it across runs).
+        """
         self.device = pick_device(device)
         self.model = model.to(self.device).eval()
         self.config: ModelConfig = model.config
@@ -74,6 +79,9 @@ class Predictor:
         self.autocast = autocast
         if self.device.type == "cpu":
             torch.set_flush_denormal(True)  # denormal floats slow CPU kernels down many times
+        self._encode, self._pair = model.encode, model.pair
+        if compile:
+            self._encode, self._pair = torch.compile(model.encode), torch.compile(model.pair)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device | None = "auto",
@@ -102,7 +110,7 @@ class Predictor:
     def encode(self, vox: Voxels) -> Encoded:
         """Encode windows ``(T,H,W)`` or ``(B,T,H,W)`` once, e.g. a keyframe to pair many times."""
         with self._amp():
-            return self.model.encode(self._batch(vox))
+            return self._encode(self._batch(vox))
 
     @torch.inference_mode()
     def descriptor(self, enc: Encoded) -> torch.Tensor:
@@ -114,7 +122,7 @@ class Predictor:
         """Both orders of the pairs ``(e1[i], e2[i])``."""
         B = e1.tokens.shape[0]
         with self._amp():
-            first, second = self.model.pair(Encoded.cat([e1, e2]), Encoded.cat([e2, e1]))
+            first, second = self._pair(Encoded.cat([e1, e2]), Encoded.cat([e2, e1]))
         return PairPrediction(
             pts1=first["pts3d"][:B], conf1=first["conf"][:B],
             pts2_in_1=second["pts3d"][:B], conf2_in_1=second["conf"][:B],
@@ -129,5 +137,6 @@ class Predictor:
         if v1.shape != v2.shape:
             raise ValueError(f"pair of different shapes {tuple(v1.shape)} and {tuple(v2.shape)}")
         with self._amp():
-            e1, e2 = self.model.encode_views(v1, v2)
-        return self.predict_encoded(e1, e2)
+            both = self._encode(torch.cat([v1, v2]))
+        B = v1.shape[0]
+        return self.predict_encoded(both.take(slice(0, B)), both.take(slice(B, None)))
