@@ -235,3 +235,48 @@ def test_torchrun_two_cpu_processes_run_two_steps(tmp_path):
     assert load_checkpoint(tmp_path / "model.pt")["step"] == 2
     # both ranks ended with the same weights (DDP averaged the gradients)
     assert "identical weights on both ranks" in result.stdout
+
+
+def test_train_command_reports_missing_data_in_one_line(tmp_path, capsys):
+    from event3r_stream.cli import main
+
+    code = main(["train", "--stage", "finetune", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "run"),
+                 "--steps", "1"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "nothing" in err and len(err.strip().splitlines()) == 1
+
+
+def plane_bank(name: str, windows: int = 6):
+    """A sim ``Bank`` of a camera sliding past a textured plane (arrays from :func:`plane_pair`)."""
+    import numpy as np
+
+    from event3r_stream.sim.shards import Bank
+
+    samples = [plane_pair(i, width=128, height=96) for i in range(windows)]
+    T_wc = np.stack([np.eye(4)] * windows)
+    T_wc[:, 0, 3] = 0.02 * np.arange(windows)
+    return Bank(name, np.stack([s["vox1"].numpy() for s in samples]).astype(np.float16),
+                np.stack([samples[0]["depth1"].numpy()] * windows).astype(np.float16), T_wc,
+                0.1 * np.arange(windows), samples[0]["K"].numpy().astype(np.float64),
+                np.full(windows, 5000, dtype=np.int64), np.ones((windows, windows)))
+
+
+@pytest.mark.slow
+def test_train_command_runs_both_stages_on_a_shard_folder(tmp_path):
+    pytest.importorskip("event3r_stream.sim.shards")
+    from event3r_stream.cli import main
+    from event3r_stream.sim.shards import write_shard
+
+    data = tmp_path / "data"
+    data.mkdir()
+    write_shard(data / "shard_000.h5", [plane_bank(f"plane-{i}") for i in range(3)])
+    common = ["--data", str(data), "--batch-size", "2", "--threads", "1", "--no-progress"]
+    assert main(["train", "--stage", "pretrain", "--out", str(tmp_path / "pre"), "--steps", "2", *common]) == 0
+    assert main(["train", "--stage", "finetune", "--out", str(tmp_path / "ft"), "--steps", "2",
+                 "--init", str(tmp_path / "pre" / "model.pt"), *common]) == 0
+    pre, ft = load_checkpoint(tmp_path / "pre" / "model.pt"), load_checkpoint(tmp_path / "ft" / "model.pt")
+    assert pre["stage"] == "pretrain" and ft["stage"] == "finetune" and ft["step"] == 2
+    assert main(["train", "--stage", "finetune", "--out", str(tmp_path / "ft"), "--steps", "3", "--resume",
+                 *common]) == 0
+    assert load_checkpoint(tmp_path / "ft" / "model.pt")["step"] == 3

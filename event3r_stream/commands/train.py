@@ -18,7 +18,7 @@ from ..errors import InputError
 from ..model.config import load_model_config
 from ..model.event3r import Event3R
 from ..training.config import STAGES, TrainConfig, load_train_config
-from ..training.data import holdout, open_dataset
+from ..training.data import open_datasets
 from ..training.trainer import LAST, Trainer, distributed_session, init_from
 
 HELP = "train Event3R: MBM pretraining or fine-tuning on labeled pairs"
@@ -64,12 +64,7 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     cfg = apply_overrides(load_train_config(args.config or args.stage), args)
     model = Event3R(load_model_config(cfg.model))
-    labeled = cfg.stage == "finetune"
-    data = open_dataset(args.data, labeled=labeled)
-    if args.val is not None:
-        train_set, val_set = data, open_dataset(args.val, labeled=labeled)
-    else:
-        train_set, val_set = holdout(data, cfg.loop.val_fraction)
+    train_set, val_set = open_datasets(args.data, cfg.stage == "finetune", args.val, cfg.loop.val_fraction)
     with distributed_session(args.device) as (info, device):
         if args.init and not args.resume:
             try:

@@ -1,35 +1,36 @@
-"""Opening training data for the ``train`` command, and the held-out split.
+"""Opening the ``train`` command's data: the simulator's pair datasets, train and held-out parts.
 
 The trainer takes any torch Dataset of sample dicts (ARCHITECTURE.md "Internal interfaces");
-files on disk are read by the simulator package's ``event3r_stream.sim.dataset.open_dataset(path,
-labeled=...)``, the one place that knows the shard format.
+files on disk (``make-dataset`` shard folders) are read by ``event3r_stream.sim.dataset.
+PairDataset``, which holds out a fixed fraction of the sequences (by name) for validation and
+augments the training part per sample.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from torch.utils.data import Dataset, Subset
+from torch.utils.data import Dataset
 
 from ..errors import InputError
 
 
-def open_dataset(path: str | Path, labeled: bool = True) -> Dataset:
-    """The dataset at ``path`` (labeled pairs, or windows only for MBM pretraining)."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "training data not found")
+def open_datasets(path: str | Path, labeled: bool, val_path: str | Path | None = None,
+                  holdout_fraction: float = 0.05) -> tuple[Dataset, Dataset | None]:
+    """(train, validation) from ``path`` (validation: ``val_path``, else the held-out sequences)."""
     try:
-        from ..sim.dataset import open_dataset as open_sim_dataset
+        from ..sim.dataset import PairDataset
     except ImportError as exc:
         raise InputError(path, f"no dataset reader available (event3r_stream.sim.dataset: {exc})") from None
-    return open_sim_dataset(path, labeled=labeled)
-
-
-def holdout(dataset: Dataset, fraction: float) -> tuple[Dataset, Dataset | None]:
-    """(train, validation): the last ``fraction`` of the samples held out (None when it is empty)."""
-    n = len(dataset)
-    k = int(round(n * fraction)) if fraction > 0 else 0
-    if k == 0 or k >= n:
-        return dataset, None
-    return Subset(dataset, range(n - k)), Subset(dataset, range(n - k, n))
+    for p in (path, val_path):
+        if p is not None and not Path(p).exists():
+            raise InputError(p, "training data not found")
+    if val_path is not None:
+        train = PairDataset(path, labeled=labeled, augment=True)
+        val = PairDataset(val_path, labeled=labeled, augment=False)
+    else:
+        train = PairDataset(path, labeled=labeled, augment=True, split="train", holdout_fraction=holdout_fraction)
+        val = PairDataset(path, labeled=labeled, augment=False, split="holdout", holdout_fraction=holdout_fraction)
+    if len(train) == 0:
+        raise InputError(path, "holds no training pairs")
+    return train, (val if len(val) else None)

@@ -67,10 +67,11 @@ def plot_curves(log_path: str | Path, png_path: str | Path, title: str = "") -> 
         pts = [(s, v) for s, v in zip(steps, data.get(key, [])) if math.isfinite(v) and v > 0]
         if pts:
             ax1.plot(*zip(*pts), label=key, marker="o" if key.startswith("val") else None, ms=3)
-    ax1.set_yscale("log")
     ax1.set_xlabel("step")
     ax1.set_title("training loss")
-    ax1.legend(fontsize=8)
+    if ax1.lines:
+        ax1.set_yscale("log")
+        ax1.legend(fontsize=8)
     for key, style in (("val_absrel", "o-"), ("val_absrel_const", "s--")):
         pts = [(s, v) for s, v in zip(steps, data.get(key, [])) if math.isfinite(v)]
         if pts:

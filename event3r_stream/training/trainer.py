@@ -191,6 +191,8 @@ class Trainer:
                 sampler.set_epoch(self.epoch)
             else:
                 sampler = RandomSampler(self.train_set, generator=torch.Generator().manual_seed(loop.seed + self.epoch))
+            if hasattr(self.train_set, "set_epoch"):  # per-epoch augmentation seeds (sim.dataset)
+                self.train_set.set_epoch(self.epoch)
             loader = DataLoader(self.train_set, batch_size=loop.batch_size, sampler=sampler, drop_last=True,
                                 num_workers=loop.workers, pin_memory=self.device.type == "cuda",
                                 persistent_workers=False)
