@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-import pytest
 import torch
 
 from event3r_stream.cli import main

@@ -68,6 +68,7 @@ def test_tiny_model_overfits_one_pair():
     assert min(errors[-20:]) < errors[0] / 10, (errors[0], errors[-20:])
 
 
+@pytest.mark.slow
 def test_mbm_loss_falls_on_unlabeled_windows():
     torch.manual_seed(0)
     data = PlanePairs(4, labeled=False, width=32, height=32)
@@ -134,6 +135,7 @@ def test_train_config_rejects_unknown_keys():
         train_config_from_dict({"stage": "warmup"})
 
 
+@pytest.mark.slow
 def test_trainer_writes_logs_checkpoints_and_resumes(tmp_path):
     torch.manual_seed(0)
     train, val = PlanePairs(4, width=W, height=H), PlanePairs(2, seed0=50, width=W, height=H)
