@@ -282,3 +282,26 @@ def test_train_command_runs_both_stages_on_a_shard_folder(tmp_path):
     assert main(["train", "--stage", "finetune", "--out", str(tmp_path / "ft"), "--steps", "3", "--resume",
                  *common]) == 0
     assert load_checkpoint(tmp_path / "ft" / "model.pt")["step"] == 3
+
+
+def test_shipped_checkpoint_is_found_or_reported():
+    from event3r_stream.model.checkpoint import shipped_checkpoint
+
+    with pytest.raises(InputError, match="no shipped checkpoint"):
+        shipped_checkpoint("no-such-weights")
+
+
+def test_shipping_weights_records_their_hash_in_the_manifest(tmp_path):
+    import json
+
+    from event3r_stream.model.checkpoint import recorded_sha256
+    from event3r_stream.training.checkpoint import ship_checkpoint
+
+    trainer = Trainer(build_model(tiny()), quick_config(steps=1), PlanePairs(2, width=W, height=H), None,
+                      tmp_path / "run", progress=False)
+    trainer.fit()
+    shipped = ship_checkpoint(tmp_path / "run" / "last.pt", "mine", folder=tmp_path / "pkg")
+    entry = json.loads((tmp_path / "pkg" / "manifest.json").read_text())["mine.pt"]
+    data = load_checkpoint(shipped, sha256=entry["sha256"])
+    assert "train" not in data and data["step"] == 1
+    assert recorded_sha256(shipped) is None  # outside the package folder only an explicit hash counts

@@ -10,7 +10,8 @@ A checkpoint is a ``torch.save``d dict of plain tensors and JSON-able values onl
     train         (training state only) optimizer, MBM head, progress, train config
 
 Its SHA-256 is recorded beside it (``FILE.sha256``, ``sha256sum`` format) by the trainer, or in
-the manifest of shipped weights (``event3r_stream/checkpoints/manifest.json``); loading checks it.
+the manifest of shipped weights (``event3r_stream/checkpoints/manifest.json``: ``{"tiny.pt":
+{"sha256": HEX, ...}}``); loading checks it. :func:`shipped_checkpoint` names the shipped file.
 """
 
 from __future__ import annotations
@@ -55,6 +56,15 @@ def recorded_sha256(path: str | Path) -> str | None:
         entry = json.loads(manifest.read_text()).get(Path(path).name)
         return None if entry is None else str(entry["sha256"]).lower()
     return None
+
+
+def shipped_checkpoint(name: str = "tiny") -> Path:
+    """Path of the weights shipped in the package as ``event3r_stream/checkpoints/NAME.pt``."""
+    path = Path(str(resources.files("event3r_stream.checkpoints").joinpath(f"{name}.pt")))
+    if not path.is_file():
+        raise InputError(path, "no shipped checkpoint of that name: train one (event3r-stream train) "
+                               "and pass --checkpoint")
+    return path
 
 
 def load_checkpoint(path: str | Path, sha256: str | None = None, verify: bool = True) -> dict[str, Any]:

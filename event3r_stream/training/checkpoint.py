@@ -8,7 +8,7 @@ from typing import Any
 import torch
 
 from ..io.files import atomic_path, write_bytes_atomic
-from ..model.checkpoint import FORMAT, file_sha256, sidecar
+from ..model.checkpoint import FORMAT, MANIFEST, file_sha256, load_checkpoint, sidecar
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> str:
@@ -19,3 +19,27 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> str:
         digest = file_sha256(tmp)
     write_bytes_atomic(sidecar(path), f"{digest}  {path.name}\n".encode())
     return digest
+
+
+def ship_checkpoint(src: str | Path, name: str = "tiny", folder: str | Path | None = None) -> Path:
+    """Copy verified weights into the package's shipped checkpoints (``NAME.pt`` + manifest entry).
+
+    ``folder`` defaults to the installed ``event3r_stream/checkpoints``; only the weights and
+    config are kept (no optimizer state).
+    """
+    import json
+    from importlib import resources
+
+    data = load_checkpoint(src)
+    folder = Path(folder) if folder is not None else Path(str(resources.files("event3r_stream.checkpoints")))
+    state = {k: data[k] for k in ("model_config", "model", "step", "metrics", "stage") if k in data}
+    dest = folder / f"{name}.pt"
+    with atomic_path(dest) as tmp:
+        torch.save({"format": FORMAT, **state}, tmp)
+        digest = file_sha256(tmp)
+    manifest_path = folder / MANIFEST
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
+    manifest[dest.name] = {"sha256": digest, "config": data["model_config"].get("name"),
+                           "step": data.get("step"), "metrics": data.get("metrics", {})}
+    write_bytes_atomic(manifest_path, json.dumps(manifest, indent=1, sort_keys=True).encode())
+    return dest
