@@ -15,7 +15,7 @@ from synthetic_pairs import PlanePairs
 
 
 def main(out: str) -> None:
-    cfg = load_train_config("finetune")
+    cfg = load_train_config("finetune-mbm")  # MBM terms too: every parameter group under DDP
     cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, steps=2, minutes=0, batch_size=2,
                                                             val_every=2, val_batches=1, log_every=1))
     with distributed_session("cpu") as (info, device):

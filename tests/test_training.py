@@ -40,8 +40,8 @@ def tiny(**changes) -> ModelConfig:
     return dataclasses.replace(ModelConfig(width=W, height=H), **changes)
 
 
-def quick_config(stage: str = "finetune", **loop):
-    cfg = load_train_config(stage)
+def quick_config(name: str = "finetune", **loop):
+    cfg = load_train_config(name)
     loop = {"steps": 4, "minutes": 0, "batch_size": 2, "val_every": 2, "log_every": 1, "ckpt_every": 100,
             "val_batches": 1, **loop}
     return dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, **loop),
@@ -52,12 +52,12 @@ def quick_config(stage: str = "finetune", **loop):
 def test_tiny_model_overfits_one_pair():
     torch.manual_seed(0)
     torch.set_flush_denormal(True)
-    sample = plane_pair(3, width=W, height=H)
+    sample = plane_pair(3, width=48, height=32)
     batch = {k: v[None] for k, v in sample.items()}
-    model = build_model(tiny())
+    model = build_model(tiny(width=48, height=32))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.0)
     errors = []
-    for _ in range(300):
+    for _ in range(200):
         out1, out2 = model(batch["vox1"], batch["vox2"])
         loss, parts = conf_regr3d_loss(out1, out2, batch)
         opt.zero_grad()
@@ -139,7 +139,7 @@ def test_train_config_rejects_unknown_keys():
 def test_trainer_writes_logs_checkpoints_and_resumes(tmp_path):
     torch.manual_seed(0)
     train, val = PlanePairs(4, width=W, height=H), PlanePairs(2, seed0=50, width=W, height=H)
-    cfg = quick_config(steps=4)
+    cfg = quick_config("finetune-mbm", steps=4)  # the joint loss of the paper, MBM terms included
     trainer = Trainer(build_model(tiny()), cfg, train, val, tmp_path, progress=False)
     metrics = trainer.fit()
     for name in ("last.pt", "model.pt", "log.csv", "curves.png"):
@@ -149,8 +149,9 @@ def test_trainer_writes_logs_checkpoints_and_resumes(tmp_path):
     log = read_log(tmp_path / "log.csv")
     assert log["step"] == [1, 2, 3, 4]
     assert all(v > 0 for v in log["lr"])
+    assert all(v > 0 for v in log["mbm"] + log["contrastive"])
     # resume: the step count and optimizer state continue
-    more = Trainer(build_model(tiny()), quick_config(steps=6), train, val, tmp_path, progress=False)
+    more = Trainer(build_model(tiny()), quick_config("finetune-mbm", steps=6), train, val, tmp_path, progress=False)
     more.resume(tmp_path / "last.pt")
     assert more.step == 4 and len(more.optimizer.state) > 0
     more.fit()
