@@ -124,9 +124,9 @@ class Runner:
 
     # --- threads ---------------------------------------------------------------------------
 
-    def _produce(self, chunks: Iterable[Events]) -> None:
+    def _produce(self, chunks: Iterable[Events], t_end_us: int | None) -> None:
         try:
-            for window in self.windower.windows(chunks):
+            for window in self.windower.windows(chunks, t_end_us):
                 if self.stop.is_set():
                     break
                 self.queue.put((window, time.perf_counter()), self.stop)
@@ -135,11 +135,13 @@ class Runner:
         finally:
             self.queue.close()
 
-    def run(self, chunks: Iterable[Events]) -> dict[str, Any]:
-        """Process the whole source (or until interrupted); returns the summary written."""
+    def run(self, chunks: Iterable[Events], t_end_us: int | None = None) -> dict[str, Any]:
+        """Process the whole source (or until interrupted); returns the summary written.
+
+        ``t_end_us``: where the source is known to end (a window ending there is complete)."""
         self.out.mkdir(parents=True, exist_ok=True)
         self._wall0 = time.perf_counter()
-        source = threading.Thread(target=self._produce, args=(chunks,), name="event-source", daemon=True)
+        source = threading.Thread(target=self._produce, args=(chunks, t_end_us), name="event-source", daemon=True)
         source.start()
         last_flush = time.perf_counter()
         try:

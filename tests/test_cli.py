@@ -101,10 +101,15 @@ def test_console_script_subprocess(tmp_path):
 
 def test_parser_lists_the_commands():
     text = build_parser().format_help()
-    assert all(name in text for name in ("info", "convert", "demo"))
+    assert all(name in text for name in ("info", "convert", "demo", "run", "live", "listen", "publish-events",
+                                         "simulate", "make-dataset", "train", "eval", "eval-model"))
 
 
-def test_demo_writes_recording_and_picture(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--seconds", "0.3"]) == 0
-    assert "sensor:       346x260" in capsys.readouterr().out
-    assert (tmp_path / "synthetic.h5").is_file() and (tmp_path / "voxels.png").read_bytes()[:4] == b"\x89PNG"
+def test_every_subcommand_has_help(capsys):
+    from event3r_stream.cli import command_modules
+
+    for name in command_modules():
+        with pytest.raises(SystemExit) as done:
+            main([name, "--help"])
+        assert done.value.code == 0
+        assert f"usage: event3r-stream {name}" in capsys.readouterr().out

@@ -14,6 +14,8 @@ from ..camera import Camera
 from ..config import load_config
 from ..errors import InputError
 from ..events import Events
+from ..io import Recording
+from ..io.sources import replay
 from ..io.transport import add_zenoh_arguments, open_session, run_publisher, session_config
 from ..pipeline import Reconstruction, TrackingConfig
 from ..runner import Runner, RunSettings
@@ -81,15 +83,18 @@ def build_runner(
     publisher=None,
     predictor=None,
     progress=None,
+    origin_us: int | None = None,
 ) -> Runner:
-    """The runner for one sensor: voxelizer at the model's grid, windower, reconstruction."""
+    """The runner for one sensor: voxelizer at the model's grid, windower, reconstruction.
+
+    Windows start at ``origin_us + k * stride`` (default: the first event's time)."""
     predictor = predictor if predictor is not None else load_model(cfg)
     mc = predictor.config
     vox = Voxelizer(camera, bins=mc.bins, size=(mc.width, mc.height), rectify_map=rectify_map)
     w = cfg.get("window", {})
     windower = Windower(dt_us=int(round(w.get("dt_ms", 50.0) * 1000)),
                         stride_us=int(round(w.get("stride_ms", w.get("dt_ms", 50.0)) * 1000)),
-                        min_events=int(w.get("min_events", 1)))
+                        min_events=int(w.get("min_events", 1)), origin_us=origin_us)
     recon = Reconstruction(predictor, vox.grid_camera.K, (mc.width, mc.height), TrackingConfig.from_dict(cfg))
     run = cfg.get("run", {})
     settings = RunSettings(live=live, queue_size=int(run.get("queue_size", 4)),
@@ -108,6 +113,8 @@ def execute(
     rectify_map=None,
     predictor=None,
     session=None,
+    origin_us: int | None = None,
+    t_end_us: int | None = None,
 ) -> dict[str, Any]:
     """Run the pipeline over ``chunks`` with a progress bar and zenoh (unless ``--no-zenoh``);
     prints and returns the summary. ``session``: an open zenoh session to publish on."""
@@ -127,13 +134,28 @@ def execute(
             bar.update(0)
 
         runner = build_runner(cfg, camera, args.out, live=live, rectify_map=rectify_map,
-                              publisher=publisher, predictor=predictor, progress=progress)
+                              publisher=publisher, predictor=predictor, progress=progress, origin_us=origin_us)
         try:
-            summary = runner.run(chunks)
+            summary = runner.run(chunks, t_end_us)
         finally:
             bar.close()
             print_summary(runner.counts(), runner, args.out)
     return summary
+
+
+def run_recording(args: argparse.Namespace, cfg: dict[str, Any], rec: Recording, start_s: float | None = None,
+                  end_s: float | None = None, speed: float | None = None) -> dict[str, Any]:
+    """Offline run over ``rec`` in ``[start_s, end_s)`` (``speed``: real-time replay factor).
+
+    Windows start on multiples of the stride in the input's time base, or at ``start_s``."""
+    camera = rec.camera or Camera.default_for(*rec.sensor_size)
+    t_first, t_last = rec.time_range()
+    stride_us = int(round(cfg["window"].get("stride_ms", 50.0) * 1000))
+    t0 = (t_first // stride_us) * stride_us if start_s is None else int(round(start_s * 1e6))
+    t1 = t_last + 1 if end_s is None else int(round(end_s * 1e6))
+    return execute(args, cfg, camera, replay(rec, t0, t1, speed=speed), live=False,
+                   total_s=max(t1 - max(t0, t_first), 0) * 1e-6, rectify_map=getattr(rec, "rectify_map", None),
+                   origin_us=t0, t_end_us=t1)
 
 
 def print_summary(counts: dict[str, Any], runner: Runner, out: Path) -> None:

@@ -1,7 +1,9 @@
-"""``event3r-stream demo``: a self-contained run on a small built-in synthetic recording.
+"""``event3r-stream demo``: the main job on built-in data, end to end.
 
-For now it writes the synthetic recording in the project format, prints ``info`` on it and
-saves a picture of the voxel grid of one window; the full reconstruction pipeline replaces it.
+Simulates the catalogue's short ``demo`` sequence (a room, hand-held motion, 240x180), runs the
+pipeline on it with the shipped checkpoint while publishing on zenoh (loopback), writes the run's
+outputs, evaluates them against the simulator's ground truth and draws the pictures: the
+trajectory against ground truth and keyframe depth maps beside the true ones.
 """
 
 from __future__ import annotations
@@ -9,87 +11,44 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
-from ..camera import Camera
-from ..events import Events
+from ..evaluation import evaluate_run, write_report
 from ..io import open_recording
-from ..io.files import atomic_path
-from ..io.project_h5 import write_project_h5
-from ..voxel import Voxelizer
-from ..windowing import Windower
-from .info import describe, format_text
+from ..sim.catalogue import lookup
+from ..sim.sequence import simulate_file
+from ._pipeline import add_pipeline_arguments, pipeline_config, run_recording
 
-HELP = "run the demo on a built-in synthetic recording (writes to --out, default out/demo)"
-SIZE = (346, 260)
+HELP = "simulate a short built-in sequence, reconstruct it with the shipped model, report ATE and AbsRel"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
-    p.add_argument("--seconds", type=float, default=1.0, help="length of the synthetic recording")
-
-
-def synthetic_recording(seconds: float = 1.0, seed: int = 0) -> tuple[Events, Camera, np.ndarray]:
-    """Bright vertical bars sweeping across a DAVIS346-sized sensor (edges fire events), a mild
-    radtan camera, and a camera trajectory translating along x, as TUM rows."""
-    rng = np.random.default_rng(seed)
-    w, h = SIZE
-    cam = Camera(np.array([[250.0, 0, 172.5], [0, 250.0, 129.5], [0, 0, 1]]), w, h,
-                 np.array([-0.05, 0.01, 0, 0, 0]))
-    parts = []
-    for x0, speed, width in ((-40.0, 300.0, 25), (-150.0, 420.0, 12), (-260.0, 520.0, 40)):
-        for edge, pol in ((0, 1), (width, -1)):
-            cols = np.arange(w)
-            t_cross = (cols - x0 - edge) / speed
-            keep = (t_cross >= 0) & (t_cross < seconds)
-            cc, yy = np.meshgrid(cols[keep], np.arange(h), indexing="ij")
-            tt = np.repeat(t_cross[keep], h) + rng.normal(0, 2e-4, cc.size)
-            parts.append(np.stack([cc.ravel(), yy.ravel(), tt, np.full(cc.size, pol)], 1))
-    noise = int(2000 * seconds)
-    parts.append(np.stack([rng.integers(0, w, noise), rng.integers(0, h, noise),
-                           rng.uniform(0, seconds, noise), rng.choice([-1, 1], noise)], 1))
-    ev = np.concatenate(parts)
-    ev = ev[(ev[:, 2] >= 0) & (ev[:, 2] < seconds)]
-    ev = ev[np.argsort(ev[:, 2], kind="stable")]
-    events = Events.from_arrays(ev[:, 0], ev[:, 1], np.rint(ev[:, 2] * 1e6), ev[:, 3], w, h, source="synthetic")
-    t = np.arange(0, seconds, 0.01)
-    poses = np.column_stack([t, 0.5 * t, np.zeros_like(t), np.zeros_like(t),
-                             np.zeros_like(t), np.zeros_like(t), np.zeros_like(t), np.ones_like(t)])
-    return events, cam, poses
-
-
-def save_voxel_picture(grid: np.ndarray, path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    T = grid.shape[0]
-    lim = float(np.abs(grid).max()) or 1.0
-    fig, axes = plt.subplots(1, T, figsize=(3 * T, 2.6), constrained_layout=True)
-    for n, ax in enumerate(axes):
-        im = ax.imshow(grid[n], cmap="RdBu_r", vmin=-lim, vmax=lim)
-        ax.set_title(f"bin {n}" + (" (reference)" if n == (T - 1) // 2 else ""), fontsize=9)
-        ax.axis("off")
-    fig.colorbar(im, ax=axes, shrink=0.8, label="signed events")
-    fig.suptitle(title, fontsize=10)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
+    p.add_argument("--duration", type=float, help="seconds of the demo sequence (default: the catalogue's, 2.5)")
+    p.add_argument("--realtime", action="store_true", help="replay the sequence at real-time speed")
+    add_pipeline_arguments(p, out_default="out/demo")
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
     out = Path(args.out)
-    events, cam, poses = synthetic_recording(args.seconds)
-    h5 = write_project_h5(out / "synthetic.h5", events, cam, poses=poses)
-    with open_recording(h5) as rec:
-        print(format_text(describe(rec)))
-        windower = Windower()
-        window = max(windower.windows(rec.chunks()), key=lambda w: len(w.events))  # the busiest
-        vox = Voxelizer(rec.camera, bins=5, size=(128, 96))
-        grid = vox(window.events, window.t0_us, window.dt_us)
-    png = out / "voxels.png"
-    save_voxel_picture(grid, png, f"window {window.index}: {len(window.events):,} events, "
-                                  f"t_ref = {window.t_ref_s:.3f} s, 128x96, T = 5")
-    print(f"wrote {h5} and {png}")
+    spec = lookup("demo", duration=args.duration)
+    sequence = out / f"{spec.name}_{spec.duration:g}s.h5"
+    if not sequence.is_file():
+        torch.set_num_threads(1)  # the simulator runs fastest single-threaded here
+        print(f"simulating the demo sequence ({spec.duration:g} s, {spec.sensor[0]}x{spec.sensor[1]}) -> {sequence}")
+        simulate_file(spec, sequence)
+    cfg = pipeline_config(args)
+    run_dir = out / "run"
+    args.out = run_dir
+    with open_recording(sequence) as rec:
+        run_recording(args, cfg, rec, speed=1.0 if args.realtime else None)
+        result = evaluate_run(run_dir, rec)
+    report = write_report(out / "report", "event3r-stream demo", {"demo": result})
+    traj, depth = result["trajectory"], result.get("keyframe_depth", {})
+    const = result.get("keyframe_depth_constant", {})
+    print(f"ATE {traj['ate_rmse']:.4f} m (Sim(3)-aligned, path length {traj['path_length']:.2f} m, "
+          f"RPE {traj.get('rpe_trans_rmse', float('nan')):.4f} m)")
+    if depth:
+        print(f"keyframe depth AbsRel {depth['abs_rel']:.3f}, delta<1.25 {depth['delta1']:.3f} "
+              f"(constant depth on the same frames: AbsRel {const.get('abs_rel', float('nan')):.3f})")
+    print(f"pictures: {report.parent / 'demo_trajectory.png'}, {report.parent / 'demo_depth.png'}; report: {report}")
     return 0

@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from ..camera import Camera
 from ..io import open_recording
-from ..io.sources import replay
-from ._pipeline import add_pipeline_arguments, execute, pipeline_config
+from ._pipeline import add_pipeline_arguments, pipeline_config, run_recording
 
 HELP = "reconstruct a recording: trajectory.tum, keyframes.h5, map.ply, summary.json in --out"
 
@@ -25,11 +23,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = pipeline_config(args)
     with open_recording(args.input, args.format) as rec:
-        camera = rec.camera or Camera.default_for(*rec.sensor_size)
-        t_first, t_last = rec.time_range()
-        t0 = t_first if args.start is None else int(round(args.start * 1e6))
-        t1 = t_last + 1 if args.end is None else int(round(args.end * 1e6))
-        chunks = replay(rec, t0, t1, speed=args.speed if args.realtime else None)
-        execute(args, cfg, camera, chunks, live=False, total_s=max(t1 - max(t0, t_first), 0) * 1e-6,
-                          rectify_map=getattr(rec, "rectify_map", None))
+        run_recording(args, cfg, rec, args.start, args.end, args.speed if args.realtime else None)
     return 0

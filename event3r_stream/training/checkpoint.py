@@ -21,11 +21,13 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> str:
     return digest
 
 
-def ship_checkpoint(src: str | Path, name: str = "tiny", folder: str | Path | None = None) -> Path:
+def ship_checkpoint(src: str | Path, name: str = "tiny", folder: str | Path | None = None,
+                    info: dict[str, Any] | None = None) -> Path:
     """Copy verified weights into the package's shipped checkpoints (``NAME.pt`` + manifest entry).
 
     ``folder`` defaults to the installed ``event3r_stream/checkpoints``; only the weights and
-    config are kept (no optimizer state).
+    config are kept (no optimizer state). ``info`` (JSON-able: recipe, data seed, validation
+    figures) is recorded in the manifest entry.
     """
     import json
     from importlib import resources
@@ -40,6 +42,6 @@ def ship_checkpoint(src: str | Path, name: str = "tiny", folder: str | Path | No
     manifest_path = folder / MANIFEST
     manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
     manifest[dest.name] = {"sha256": digest, "config": data["model_config"].get("name"),
-                           "step": data.get("step"), "metrics": data.get("metrics", {})}
+                           "step": data.get("step"), "metrics": data.get("metrics", {}), **(info or {})}
     write_bytes_atomic(manifest_path, json.dumps(manifest, indent=1, sort_keys=True).encode())
     return dest

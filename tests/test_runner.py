@@ -1,0 +1,164 @@
+"""The streaming runner end to end: a simulated sequence, a real Event3R (randomly initialised:
+the plumbing is what is tested here; accuracy is tested with the shipped model in
+test_demo.py), real gtsam, real zenoh on loopback."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from event3r_stream.cli import main
+from event3r_stream.commands._pipeline import build_runner
+from event3r_stream.config import load_config
+from event3r_stream.errors import InputError
+from event3r_stream.io import open_recording, outputs
+from event3r_stream.io.listener import RunListener
+from event3r_stream.io.sources import replay
+from event3r_stream.io.transport import open_session, zenoh_config
+from event3r_stream.model import Predictor, build_model, load_model_config
+from event3r_stream.sim.catalogue import lookup
+from event3r_stream.sim.sequence import simulate_file
+from event3r_stream.training.checkpoint import save_checkpoint
+from zenoh_loopback import free_endpoint, wait_until
+
+pytestmark = pytest.mark.slow
+SUMMARY_FIELDS = {"events", "windows", "keyframes", "dropped_windows", "stream_s", "wall_s", "realtime_factor"}
+
+
+def port_open(endpoint: str) -> bool:
+    host, port = endpoint.split("/")[1].rsplit(":", 1)
+    with socket.socket() as s:
+        return s.connect_ex((host, int(port))) == 0
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory) -> Path:
+    """0.8 s of the demo scene at 240x180 (about 10 s to simulate here)."""
+    path = tmp_path_factory.mktemp("seq") / "short.h5"
+    simulate_file(lookup("demo", duration=0.8), path, progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    """A randomly initialised tiny model, saved in the real checkpoint format."""
+    torch.manual_seed(0)
+    model = build_model(load_model_config("tiny"))
+    path = tmp_path_factory.mktemp("ckpt") / "random.pt"
+    save_checkpoint(path, {"model_config": model.config.to_dict(), "model": model.state_dict(), "step": 0,
+                           "metrics": {}})
+    return path
+
+
+def test_run_writes_every_output_with_the_contract_fields(sequence, checkpoint, tmp_path):
+    out = tmp_path / "run"
+    assert main(["run", str(sequence), "--out", str(out), "--checkpoint", str(checkpoint), "--no-zenoh"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_FIELDS <= summary.keys()
+    # 16 windows on multiples of 50 ms; the stream ends inside the last one (skipped as partial)
+    assert summary["windows"] == 15 and summary["dropped_windows"] == 0 and not summary["interrupted"]
+    assert summary["skipped_windows"] == 1
+    assert summary["realtime_factor"] == pytest.approx(summary["stream_s"] / summary["wall_s"], rel=1e-6)
+    rows = outputs.read_trajectory(out / "trajectory.tum")
+    assert len(rows) == summary["windows"]
+    np.testing.assert_allclose(rows[:, 0], 0.025 + 0.05 * np.arange(15), atol=1e-6)  # centre-bin times
+    np.testing.assert_allclose(np.linalg.norm(rows[:, 4:], axis=1), 1.0, atol=1e-6)
+    with h5py.File(out / "keyframes.h5") as f:
+        k = len(f["t"])
+        assert k == summary["keyframes"] >= 1
+        assert f["T_wc"].shape == (k, 4, 4) and f["K"].shape == (3, 3)
+        assert f["depth"].shape == f["conf"].shape == (k, 180, 240)  # the sensor's resolution
+    pts, conf = outputs.read_map(out / "map.ply")
+    assert pts.shape == (len(conf), 3) and np.isfinite(pts).all()
+
+
+def test_start_and_end_select_a_time_range(sequence, checkpoint, tmp_path):
+    out = tmp_path / "part"
+    assert main(["run", str(sequence), "--out", str(out), "--checkpoint", str(checkpoint), "--no-zenoh",
+                 "--start", "0.2", "--end", "0.5"]) == 0
+    rows = outputs.read_trajectory(out / "trajectory.tum")
+    assert len(rows) == 6 and rows[0, 0] == pytest.approx(0.225)
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, checkpoint):
+    missing = tmp_path / "nope.h5"
+    assert main(["run", str(missing), "--out", str(tmp_path / "o"), "--no-zenoh"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope.h5" in err[0] and "no such file" in err[0]
+
+
+def test_sigterm_mid_run_leaves_valid_outputs(sequence, checkpoint, tmp_path):
+    config = tmp_path / "fast_flush.toml"
+    config.write_text('extends = "default"\n[run]\nflush_s = 0.2\n')
+    out = tmp_path / "cut"
+    cmd = [sys.executable, "-m", "event3r_stream", "run", str(sequence), "--out", str(out), "--checkpoint",
+           str(checkpoint), "--no-zenoh", "--realtime", "--speed", "0.1", "--config", str(config)]  # 8 s
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def some_windows() -> bool:
+        try:
+            return len(outputs.read_trajectory(out / "trajectory.tum")) >= 2
+        except (OSError, InputError):
+            return False
+
+    assert wait_until(lambda: some_windows() or proc.poll() is not None, timeout=90, step=0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] and 2 <= summary["windows"] < 15
+    assert len(outputs.read_trajectory(out / "trajectory.tum")) == summary["windows"]
+    assert len(outputs.read_keyframes(out / "keyframes.h5").t) == summary["keyframes"]
+    outputs.read_map(out / "map.ply")
+
+
+def test_live_mode_fed_faster_than_inference_drops_oldest_windows_with_a_bounded_queue(
+        sequence, checkpoint, tmp_path):
+    cfg = load_config("pipeline", "default")
+    cfg["run"] = {**cfg["run"], "queue_size": 2}
+    predictor = Predictor.from_checkpoint(checkpoint, device="cpu")
+    with open_recording(sequence) as rec:
+        runner = build_runner(cfg, rec.camera, tmp_path / "live", live=True, predictor=predictor)
+        queued = []
+        runner.progress = lambda windows, stream_s: queued.append(len(runner.queue))
+        # windows arrive every 50 ms / 6 = 8 ms; one window's inference alone takes over 25 ms here
+        summary = runner.run(replay(rec, speed=6.0))
+    assert summary["dropped_windows"] > 0
+    assert summary["windows"] + summary["dropped_windows"] + summary["skipped_windows"] == 16
+    assert max(queued) <= 2
+    assert len(outputs.read_trajectory(tmp_path / "live" / "trajectory.tum")) == summary["windows"]
+
+
+def test_late_subscriber_gets_the_whole_map_and_trajectory_over_zenoh(sequence, checkpoint, tmp_path):
+    ep = free_endpoint()
+    out = tmp_path / "z"
+    argv = ["run", str(sequence), "--out", str(out), "--checkpoint", str(checkpoint), "--realtime",
+            "--speed", "0.3", "--zenoh-listen", ep, "--run", "t1"]
+    result = {}
+    worker = threading.Thread(target=lambda: result.setdefault("rc", main(argv)))
+    worker.start()
+    assert wait_until(lambda: port_open(ep), timeout=60)
+    session = open_session(zenoh_config(connect=[ep]))
+    try:
+        listener = RunListener(session, "t1")
+        assert wait_until(lambda: listener.sync(timeout=0.5) and listener.stats()["trajectory"] >= 4, timeout=60)
+        joined = listener.stats()
+        assert joined["map_points"] > 0
+        worker.join(timeout=120)
+        assert result["rc"] == 0
+        assert wait_until(lambda: len(listener.trajectory()) == 15, timeout=10)
+        np.testing.assert_allclose(listener.trajectory(), outputs.read_trajectory(out / "trajectory.tum"), atol=1e-6)
+        listener.close()
+    finally:
+        session.close()
