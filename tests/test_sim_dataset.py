@@ -126,3 +126,17 @@ def test_validation_set_is_named_varied_and_unlike_training():
     assert any(s.speed >= 3 for s in VALIDATION)  # fast motion
     assert all(set(s.families) == {"photo", "cells"} for s in VALIDATION)
     assert lookup("random", seed=1).families != VALIDATION[0].families
+
+
+def test_sequence_fraction_keeps_a_fixed_share_of_the_sequences(bank):
+    import dataclasses
+
+    banks = [dataclasses.replace(bank, name=f"seq{k:03d}") for k in range(20)]
+    full = PairDataset(banks, augment=False, min_overlap=0.2, min_events=0)
+    tenth = PairDataset(banks, augment=False, min_overlap=0.2, min_events=0, sequence_fraction=0.1)
+    again = PairDataset(banks, augment=False, min_overlap=0.2, min_events=0, sequence_fraction=0.1)
+    half = PairDataset(banks, augment=False, min_overlap=0.2, min_events=0, sequence_fraction=0.5)
+    assert len(tenth._meta) == 2 and len(half._meta) == 10 and len(full._meta) == 20
+    assert [m[1] for m in tenth._meta] == [m[1] for m in again._meta]  # deterministic
+    assert {m[1] for m in tenth._meta} <= {m[1] for m in half._meta}  # nested subsets
+    assert len(tenth) * 10 == len(full)

@@ -30,6 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", help="model config name or TOML file (default: the train config's)")
     p.add_argument("--data", type=Path, required=True, help="training data folder")
     p.add_argument("--val", type=Path, help="validation data (default: a held-out part of --data)")
+    p.add_argument("--data-fraction", type=float, default=1.0, metavar="F",
+                   help="train on this share of the sequences (label-efficiency experiments; default 1)")
     p.add_argument("--out", type=Path, required=True, help="run folder (checkpoints, log.csv, curves.png)")
     p.add_argument("--steps", type=int, help="step budget (0: none)")
     p.add_argument("--minutes", type=float, help="wall-clock budget in minutes (0: none)")
@@ -64,7 +66,10 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     cfg = apply_overrides(load_train_config(args.config or args.stage), args)
     model = Event3R(load_model_config(cfg.model))
-    train_set, val_set = open_datasets(args.data, cfg.stage == "finetune", args.val, cfg.loop.val_fraction)
+    if not 0 < args.data_fraction <= 1:
+        raise InputError("--data-fraction", f"must be in (0, 1], got {args.data_fraction}")
+    train_set, val_set = open_datasets(args.data, cfg.stage == "finetune", args.val, cfg.loop.val_fraction,
+                                       args.data_fraction)
     with distributed_session(args.device) as (info, device):
         if args.init and not args.resume:
             try:

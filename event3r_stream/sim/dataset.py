@@ -22,6 +22,7 @@ voxel-level event dropout and noise.
 from __future__ import annotations
 
 import os
+import zlib
 from pathlib import Path
 
 import h5py
@@ -70,11 +71,14 @@ class PairDataset(torch.utils.data.Dataset):
         split: str = "all",
         holdout_fraction: float = 0.05,
         seed: int = 0,
+        sequence_fraction: float = 1.0,
     ):
         """``source``: a ``make-dataset`` folder, one shard file, or a list of in-memory banks.
 
         ``split`` is ``all``, ``train`` or ``holdout`` (a fixed ``holdout_fraction`` of the
         sequences, chosen by name). ``normalize`` is the Voxelizer's (``none`` or ``nonzero``).
+        ``sequence_fraction`` keeps that share of the (split's) sequences, chosen by another hash
+        of the name: the label-efficiency experiments fine-tune on 10% of the labeled pairs.
         """
         if split not in ("all", "train", "holdout"):
             raise ValueError(f"split must be all, train or holdout, got {split!r}")
@@ -99,10 +103,13 @@ class PairDataset(torch.utils.data.Dataset):
                                                            g["T_wc"][()], g["K"][()])))
                 except (OSError, KeyError) as exc:
                     raise InputError(path, f"not a readable bank shard ({exc})") from None
+        if split != "all":
+            entries = [e for e in entries if _holdout(e[1], holdout_fraction) == (split == "holdout")]
+        if sequence_fraction < 1.0:  # the first share of the sequences in a fixed hashed order
+            keep = int(np.ceil(sequence_fraction * len(entries)))
+            entries = sorted(entries, key=lambda e: zlib.crc32(("subset:" + e[1]).encode()))[:keep]
         pairs, self._meta = [], []
         for k, name, meta in entries:
-            if split != "all" and (_holdout(name, holdout_fraction) != (split == "holdout")):
-                continue
             s = len(self._meta)
             self._meta.append((k, name, np.asarray(meta.T_wc), np.asarray(meta.K, dtype=np.float64)))
             ok_events = np.asarray(meta.events) >= min_events
@@ -207,8 +214,6 @@ class _Meta:
 
 
 def _holdout(name: str, fraction: float) -> bool:
-    import zlib
-
     return (zlib.crc32(name.encode()) % 10000) < fraction * 10000
 
 

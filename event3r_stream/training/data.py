@@ -16,8 +16,9 @@ from ..errors import InputError
 
 
 def open_datasets(path: str | Path, labeled: bool, val_path: str | Path | None = None,
-                  holdout_fraction: float = 0.05) -> tuple[Dataset, Dataset | None]:
-    """(train, validation) from ``path`` (validation: ``val_path``, else the held-out sequences)."""
+                  holdout_fraction: float = 0.05, sequence_fraction: float = 1.0) -> tuple[Dataset, Dataset | None]:
+    """(train, validation) from ``path`` (validation: ``val_path``, else the held-out sequences);
+    the training part keeps ``sequence_fraction`` of its sequences."""
     try:
         from ..sim.dataset import PairDataset
     except ImportError as exc:
@@ -26,10 +27,11 @@ def open_datasets(path: str | Path, labeled: bool, val_path: str | Path | None =
         if p is not None and not Path(p).exists():
             raise InputError(p, "training data not found")
     if val_path is not None:
-        train = PairDataset(path, labeled=labeled, augment=True)
+        train = PairDataset(path, labeled=labeled, augment=True, sequence_fraction=sequence_fraction)
         val = PairDataset(val_path, labeled=labeled, augment=False)
     else:
-        train = PairDataset(path, labeled=labeled, augment=True, split="train", holdout_fraction=holdout_fraction)
+        train = PairDataset(path, labeled=labeled, augment=True, split="train", holdout_fraction=holdout_fraction,
+                            sequence_fraction=sequence_fraction)
         val = PairDataset(path, labeled=labeled, augment=False, split="holdout", holdout_fraction=holdout_fraction)
     if len(train) == 0:
         raise InputError(path, "holds no training pairs")
