@@ -15,23 +15,25 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 DELTA_THRESHOLD = 1.25
+MIN_DEPTH = 1e-6  # predictions are clipped to this before scaling
 
 
 def depth_metrics(
     pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None, median_scale: bool = True
 ) -> dict[str, float]:
-    """AbsRel and delta<1.25 of one depth map; ``valid`` defaults to finite, positive ``gt``.
+    """AbsRel and delta<1.25 of one depth map over the pixels with finite, positive ``gt`` (and
+    ``valid``). A non-positive or non-finite prediction there counts as a (large) error.
 
     With ``median_scale`` the prediction is first multiplied by ``median(gt) / median(pred)``.
     """
     pred = np.asarray(pred, dtype=np.float64)
     gt = np.asarray(gt, dtype=np.float64)
-    ok = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
+    ok = np.isfinite(gt) & (gt > 0)
     if valid is not None:
         ok &= np.asarray(valid, dtype=bool)
     if not ok.any():
         return {"abs_rel": float("nan"), "delta1": float("nan"), "scale": float("nan"), "pixels": 0}
-    p, g = pred[ok], gt[ok]
+    p, g = np.nan_to_num(pred[ok], nan=MIN_DEPTH, posinf=MIN_DEPTH, neginf=MIN_DEPTH).clip(min=MIN_DEPTH), gt[ok]
     scale = float(np.median(g) / np.median(p)) if median_scale else 1.0
     p = p * scale
     ratio = np.maximum(p / g, g / p)

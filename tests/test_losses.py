@@ -7,7 +7,6 @@ import torch
 
 from event3r_stream.training.augment import EventAugment, hflip, swap_views, time_shift
 from event3r_stream.training.losses import avg_dis_normalize, conf_regr3d_loss, regr3d
-from event3r_stream.training.metrics import abs_rel, constant_depth_abs_rel
 from synthetic_pairs import PlanePairs
 
 
@@ -57,15 +56,6 @@ def test_avg_dis_normalization_gives_unit_mean_distance(batch):
     n1, n2 = avg_dis_normalize(3 * batch["pts1"], 3 * batch["pts2"], batch["valid1"], batch["valid2"])
     d = torch.cat([n1.norm(dim=-1).flatten(1), n2.norm(dim=-1).flatten(1)], 1)
     torch.testing.assert_close(d.mean(1), torch.ones(3))
-
-
-def test_abs_rel_is_zero_for_scaled_truth_and_constant_baseline_is_the_median_spread(batch):
-    depth, valid = batch["depth1"], batch["valid1"]
-    assert float(abs_rel(4.2 * depth, depth, valid).max()) < 1e-6
-    const = constant_depth_abs_rel(depth, valid)
-    g = depth[0][valid[0]]
-    assert float(const[0]) == pytest.approx(float(((g.median() - g).abs() / g).mean()), rel=1e-5)
-    assert float(const.min()) > 0
 
 
 def test_swap_views_moves_ground_truth_into_view_2s_frame(batch):

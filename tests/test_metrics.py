@@ -102,3 +102,11 @@ def test_evo_ate_equals_a_direct_umeyama_computation():
     direct = np.sqrt(np.mean(np.sum((fit.apply(est) - ref) ** 2, axis=1)))
     assert m["ate_rmse"] == pytest.approx(direct, rel=1e-6)
     assert m["ate_rmse"] > 0.01
+
+
+def test_non_positive_predictions_count_as_errors_and_constant_baseline_is_the_median_spread():
+    gt = np.array([1.0, 2.0, 4.0, 8.0])
+    bad = metrics.depth_metrics(np.array([1.0, 2.0, -4.0, 8.0]), gt, median_scale=False)
+    assert bad["pixels"] == 4 and bad["abs_rel"] == pytest.approx((1 - 1e-6 / 4) / 4)
+    const = metrics.constant_depth_metrics(gt)
+    assert const["abs_rel"] == pytest.approx(np.mean(np.abs(np.median(gt) - gt) / gt))

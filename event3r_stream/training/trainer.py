@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
@@ -40,7 +41,7 @@ from .checkpoint import save_checkpoint
 from .config import TrainConfig
 from .logbook import CsvLog, plot_curves
 from .mbm import MaskedBinModeling
-from .metrics import abs_rel, constant_depth_abs_rel
+from ..metrics import constant_depth_metrics, depth_metrics
 from .losses import conf_regr3d_loss
 from .objectives import FinetuneObjective, PretrainObjective
 
@@ -278,14 +279,16 @@ class Trainer:
             for k, v in {"loss": loss, **logs}.items():
                 sums[k] = sums.get(k, 0.0) + float(v)
             if self.cfg.stage != "pretrain":
-                rel.append(abs_rel(out1["pts3d"][..., 2], batch["depth1"], batch["valid1"]))
-                const.append(constant_depth_abs_rel(batch["depth1"], batch["valid1"]))
+                pred = out1["pts3d"][..., 2].float().cpu().numpy()
+                gt, valid = batch["depth1"].float().cpu().numpy(), batch["valid1"].cpu().numpy()
+                rel += [depth_metrics(p, g, v)["abs_rel"] for p, g, v in zip(pred, gt, valid)]
+                const += [constant_depth_metrics(g, v)["abs_rel"] for g, v in zip(gt, valid)]
             n += 1
         torch.random.set_rng_state(rng)
         out = {f"val_{k}": v / max(n, 1) for k, v in sums.items()}
         if rel:
-            out["val_absrel"] = float(torch.cat(rel).nanmean())
-            out["val_absrel_const"] = float(torch.cat(const).nanmean())
+            out["val_absrel"] = float(np.nanmean(rel))
+            out["val_absrel_const"] = float(np.nanmean(const))
         return out
 
     def fit(self) -> dict[str, float]:
