@@ -83,7 +83,7 @@ class _Keyframe:
     id: int
     window: int
     t_s: float
-    vox: np.ndarray
+    vox: np.ndarray  # float16: kept to re-encode the keyframe when its encoding was dropped
     encoded: Any | None
 
 
@@ -103,7 +103,7 @@ class Reconstruction:
         self.fmap: FusionMap | None = None  # made with the first keyframe (its scale sets the voxel size)
         self.keyframes: dict[int, _Keyframe] = {}
         self.current = -1
-        self.counts = {KEYFRAME: 0, TRACKED: 0, PREDICTED: 0, RESET: 0, "loops": 0}
+        self.counts = {KEYFRAME: 0, TRACKED: 0, PREDICTED: 0, RESET: 0, "loops": 0, "revisits": 0}
         self._pending: tuple[int, float, np.ndarray, Any] | None = None
 
     # --- the loop ------------------------------------------------------------------------
@@ -141,6 +141,9 @@ class Reconstruction:
             return self._predicted(index, t_s, kf)
         new, _ = self.config.keyframe.decide(rel, geometry.overlap_fraction(ab.pts2, ab.conf2, self.K, self.size))
         if new:
+            revisit = self._revisit(enc, t_s, index, kf)
+            if revisit is not None:
+                return revisit
             n, moved = self._add_keyframe(vox, enc, t_s, index, S_wc, {kf: rel}, ba)
             self.counts[KEYFRAME] += 1
             return WindowPose(index, t_s, self.graph.pose(n).T_wc, n, rel.quality, KEYFRAME, moved)
@@ -148,6 +151,42 @@ class Reconstruction:
         self.fmap.update_keyframe(kf, s * ab.pts1, ab.conf1)
         self.counts[TRACKED] += 1
         return WindowPose(index, t_s, S_wc.T_wc, kf, rel.quality, TRACKED)
+
+    def _revisit(self, enc, t_s: float, index: int, kf: int) -> WindowPose | None:
+        """Before a new keyframe: an older keyframe that already covers the window, if any.
+
+        Candidates come from descriptor retrieval (the current keyframe and its covisible
+        neighbours excluded); the first whose pair with the window passes the keyframe policy
+        becomes the current keyframe, tied to the previous one by a robust loop factor. This keeps
+        the keyframes (and the memory) bounded by the space explored, not by time.
+        """
+        if not self.config.loop_closure:
+            return None
+        skip = {kf} | self.covis.neighbors(kf)
+        for cand, _ in self.loops.candidates(self._descriptor(enc), exclude_recent=0):
+            if cand in skip:
+                continue
+            ab, ba = self._pair(self._encoding(cand), enc)
+            try:
+                rel = geometry.keyframe_relative(ab, ba, pts_a=self.fmap.keyframe(cand)[0])
+            except ValueError:
+                continue
+            if self.config.keyframe.decide(rel, geometry.overlap_fraction(ab.pts2, ab.conf2, self.K, self.size))[0]:
+                continue
+            moved: tuple[int, ...] = ()
+            link = self._verify(cand, self._encoding(kf), self.fmap.keyframe(kf)[0])  # S_{kf,cand}
+            if link is not None and link.quality >= self.config.loop.min_quality:
+                self.graph.add_loop(kf, cand, link)
+                self.covis.link(kf, cand)
+                self.counts["loops"] += 1
+                moved = tuple(sorted(self.graph.update()))
+                self.graph.reject_inconsistent_loops()
+                if moved:
+                    self.fmap.set_poses({k: self.graph.pose(k) for k in moved})
+            self.current = cand
+            self.counts["revisits"] += 1
+            return WindowPose(index, t_s, (self.graph.pose(cand) @ rel.S).T_wc, cand, rel.quality, TRACKED, moved)
+        return None
 
     def _predicted(self, index: int, t_s: float, kf: int) -> WindowPose:
         self.counts[PREDICTED] += 1
@@ -179,7 +218,7 @@ class Reconstruction:
         depth = geometry.median_depth(ab.pts1, ab.conf1, self.config.min_conf)
         voxel = self.config.voxel_fraction * (depth if np.isfinite(depth) and depth > 0 else 1.0)
         self.fmap = FusionMap(FusionConfig(**{**self.config.fusion.__dict__, "voxel_size": voxel}))
-        self.keyframes[0] = _Keyframe(0, index, t_s, vox, enc)
+        self.keyframes[0] = _Keyframe(0, index, t_s, vox.astype(np.float16), enc)
         self.graph.add_keyframe(0, Sim3.identity())
         self.graph.update()
         self.covis.add(0)
@@ -195,7 +234,7 @@ class Reconstruction:
         window's pointmap ``ba.pts1``, which becomes the keyframe's stored pointmap.
         """
         n = max(self.keyframes) + 1
-        self.keyframes[n] = _Keyframe(n, index, t_s, vox, enc)
+        self.keyframes[n] = _Keyframe(n, index, t_s, vox.astype(np.float16), enc)
         self.graph.add_keyframe(n, S_wc)
         for other in self.covis.add(n):
             rel = measured.get(other)
@@ -238,7 +277,7 @@ class Reconstruction:
     def _encoding(self, kf: int):
         k = self.keyframes[kf]
         if k.encoded is None:
-            k.encoded = self.model.encode(k.vox)
+            k.encoded = self.model.encode(k.vox.astype(np.float32))
         return k.encoded
 
     def _trim_encodings(self) -> None:

@@ -107,7 +107,8 @@ class Runner:
         self.progress = progress
         self.sensor = voxelizer.camera
         self.rows: list[np.ndarray] = []
-        self.latency_ms: list[float] = []
+        self.latency_ms: list[float] = []  # window queued -> its pose out
+        self.compute_ms: list[float] = []  # voxelization + reconstruction step
         self.lock = threading.Lock()  # guards the reconstruction against zenoh's query threads
         self.queue = WindowQueue(settings.queue_size, drop_oldest=settings.live)
         self.stop = threading.Event()
@@ -176,6 +177,7 @@ class Runner:
         self.stream_s = window.t_end_us * 1e-6 - self._t_first
         now = time.perf_counter()
         self.latency_ms.append((now - queued_at) * 1e3)
+        self.compute_ms.append((now - t0) * 1e3)
         if self.publisher is not None:
             self._publish(pose, now - t0)
         if self.progress is not None:
@@ -220,6 +222,7 @@ class Runner:
         """What the status heartbeat and the summary report."""
         wall = time.perf_counter() - self._wall0
         lat = np.array(self.latency_ms) if self.latency_ms else np.zeros(1)
+        comp = np.array(self.compute_ms) if self.compute_ms else np.zeros(1)
         return {
             "events": int(self.events),
             "windows": len(self.rows),
@@ -231,6 +234,8 @@ class Runner:
             "realtime_factor": float(self.stream_s / wall) if wall > 0 else 0.0,
             "latency_ms_p50": float(np.percentile(lat, 50)),
             "latency_ms_p95": float(np.percentile(lat, 95)),
+            "compute_ms_p50": float(np.percentile(comp, 50)),
+            "compute_ms_p95": float(np.percentile(comp, 95)),
         }
 
     def flush(self) -> dict[str, Any]:

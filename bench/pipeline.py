@@ -1,0 +1,118 @@
+"""Pipeline benchmark: realtime factor, per-window latency, and memory over a long stream.
+
+1. Offline run of the tiny model (the shipped checkpoint) over the demo sequence: the realtime
+   factor (input seconds / wall seconds; floor 1.0 with 50 ms windows), per-window compute and
+   end-to-end latency percentiles, next to the bare model cost per window (encode the window,
+   decode the pair in both orders) measured in the same run.
+2. Memory (RSS) over a long stream (default 10 minutes of input): the demo sequence replayed
+   over and over, time-shifted, so that the camera keeps revisiting the same room and the map
+   stops growing; RSS is sampled every simulated minute (floor: flat once the map stops growing).
+
+    .venv/bin/python bench/pipeline.py [--minutes 10] [--threads 2] [--checkpoint PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+
+from event3r_stream.commands._pipeline import build_runner, load_model
+from event3r_stream.config import load_config
+from event3r_stream.events import Events
+from event3r_stream.io import open_recording
+from event3r_stream.sim.catalogue import lookup
+from event3r_stream.sim.sequence import simulate_file
+from event3r_stream.voxel import Voxelizer
+from event3r_stream.windowing import Windower
+
+
+def rss_mb() -> float:
+    """Current resident set size (Linux /proc), MB."""
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * resource.getpagesize() / 2**20
+
+
+def demo_sequence(folder: Path) -> Path:
+    spec = lookup("demo")
+    path = folder / f"{spec.name}_{spec.duration:g}s.h5"
+    if not path.is_file():
+        torch.set_num_threads(1)
+        simulate_file(spec, path)
+    return path
+
+
+def model_cost_ms(predictor, rec, repeats: int = 30) -> float:
+    """Median bare model cost per window: encode the window, both orders against a keyframe."""
+    mc = predictor.config
+    vox = Voxelizer(rec.camera, bins=mc.bins, size=(mc.width, mc.height))
+    grids = [vox(w.events, w.t0_us, w.dt_us) for w in Windower(min_events=200).windows(rec.chunks())][:repeats + 1]
+    kf = predictor.encode(grids[0])
+    times = []
+    for g in grids[1:]:
+        t0 = time.perf_counter()
+        predictor.predict_encoded(kf, predictor.encode(g)).numpy()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(times))
+
+
+def looped(rec, minutes: float) -> Iterator[Events]:
+    """The recording again and again, each pass shifted to start where the last one ended."""
+    t_first, t_last = rec.time_range()
+    span = t_last + 1 - t_first
+    passes = int(np.ceil(minutes * 60e6 / span))
+    for k in range(passes):
+        for chunk in rec.chunks():
+            yield Events(chunk.x, chunk.y, chunk.t + k * span, chunk.p, chunk.width, chunk.height)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=10.0, help="length of the long stream (input minutes)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--checkpoint", default="default")
+    ap.add_argument("--out", type=Path, default=Path("out/bench"))
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    cfg = load_config("pipeline", "default")
+    cfg["model"] = {**cfg["model"], "checkpoint": args.checkpoint, "threads": args.threads, "device": "cpu"}
+    predictor = load_model(cfg)
+    seq = demo_sequence(args.out)
+    with open_recording(seq) as rec:
+        ref = model_cost_ms(predictor, rec)
+        runner = build_runner(cfg, rec.camera, args.out / "run", live=False, predictor=predictor, origin_us=0)
+        s = runner.run(rec.chunks(), rec.time_range()[1] + 1)
+        print(f"offline run, {s['windows']} windows of 50 ms, tiny, {args.threads} threads:")
+        print(f"  realtime factor {s['realtime_factor']:.2f} (floor 1.0)")
+        print(f"  compute per window p50 {s['compute_ms_p50']:.1f} ms, p95 {s['compute_ms_p95']:.1f} ms; "
+              f"end-to-end latency p50 {s['latency_ms_p50']:.1f} ms, p95 {s['latency_ms_p95']:.1f} ms")
+        print(f"  bare model per window (same run) {ref:.1f} ms: pipeline/model = {s['compute_ms_p50'] / ref:.2f}x")
+
+        samples: list[tuple[float, float, int, int]] = []
+        no_flush = {**cfg, "run": {**cfg["run"], "flush_s": 1e9}}  # outputs once, at the end
+        runner = build_runner(no_flush, rec.camera, args.out / "long", live=False, predictor=predictor, origin_us=0)
+        next_minute = [1.0]
+
+        def progress(windows: int, stream_s: float) -> None:
+            if stream_s >= next_minute[0] * 60:
+                samples.append((stream_s / 60, rss_mb(), len(runner.recon.fmap or []), len(runner.recon.keyframes)))
+                print(f"  minute {samples[-1][0]:5.1f}: RSS {samples[-1][1]:7.1f} MB, map {samples[-1][2]} cells, "
+                      f"{samples[-1][3]} keyframes", flush=True)
+                next_minute[0] += 1.0
+
+        runner.progress = progress
+        print(f"long stream: the {rec.time_range()[1] / 1e6:.1f} s demo sequence looped for {args.minutes:g} minutes")
+        s = runner.run(looped(rec, args.minutes))
+    if len(samples) >= 2:
+        first, last = samples[0][1], samples[-1][1]
+        print(f"  RSS after minute {samples[0][0]:.0f}: {first:.1f} MB, after minute {samples[-1][0]:.0f}: "
+              f"{last:.1f} MB: ratio {last / first:.3f} (flat = 1.0); realtime factor {s['realtime_factor']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
