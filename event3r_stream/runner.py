@@ -95,8 +95,10 @@ class Runner:
         settings: RunSettings = RunSettings(),
         publisher: Any | None = None,
         progress: Callable[[int, float], None] | None = None,
+        viewer: Any | None = None,
     ):
-        """``publisher`` is an :class:`event3r_stream.io.transport.RunPublisher` (or None);
+        """``publisher`` is an :class:`event3r_stream.io.transport.RunPublisher` (or None),
+        ``viewer`` an :class:`event3r_stream.io.viewer.RerunRecording` (or None);
         ``progress(windows, stream_s)`` is called after every window."""
         self.recon = recon
         self.voxelizer = voxelizer
@@ -105,6 +107,7 @@ class Runner:
         self.settings = settings
         self.publisher = publisher
         self.progress = progress
+        self.viewer = viewer
         self.sensor = voxelizer.camera
         self.rows: list[np.ndarray] = []
         self.latency_ms: list[float] = []  # window queued -> its pose out
@@ -161,6 +164,8 @@ class Runner:
             summary = self.flush()
             if self.publisher is not None:
                 self.publisher.close("interrupted" if self.interrupted else "finished")
+            if self.viewer is not None:
+                self.viewer.close()
         return summary
 
     # --- per window ------------------------------------------------------------------------
@@ -180,6 +185,8 @@ class Runner:
         self.compute_ms.append((now - t0) * 1e3)
         if self.publisher is not None:
             self._publish(pose, now - t0)
+        if self.viewer is not None:
+            self._view(pose)
         if self.progress is not None:
             self.progress(len(self.rows), self.stream_s)
 
@@ -195,6 +202,11 @@ class Runner:
         if len(self.rows) % self.settings.delta_every == 0:
             self._publish_delta()
         pub.status(self.counts(compute_s))
+
+    def _view(self, pose: WindowPose) -> None:
+        self.viewer.pose(pose.t_s, pose.T_wc)
+        if (pose.status == KEYFRAME or pose.moved) and self.recon.fmap is not None:
+            self.viewer.map(*self.recon.fmap.downsampled(2 * self.recon.fmap.config.voxel_size))
 
     def _publish_delta(self) -> None:
         with self.lock:

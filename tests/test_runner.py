@@ -162,3 +162,12 @@ def test_late_subscriber_gets_the_whole_map_and_trajectory_over_zenoh(sequence, 
         listener.close()
     finally:
         session.close()
+
+
+def test_viewer_recording_is_written_when_asked(sequence, checkpoint, tmp_path):
+    pytest.importorskip("rerun", reason="the viewer extra (rerun-sdk) is not installed")
+    rrd = tmp_path / "run.rrd"
+    assert main(["run", str(sequence), "--out", str(tmp_path / "v"), "--checkpoint", str(checkpoint), "--no-zenoh",
+                 "--end", "0.3", "--viewer", str(rrd)]) == 0
+    data = rrd.read_bytes()
+    assert data[:4] == b"RRF2" and len(data) > 10_000  # rerun's file magic, poses and a map logged

@@ -34,6 +34,8 @@ def add_pipeline_arguments(p: argparse.ArgumentParser, out_default: str | None =
     p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads")
     p.add_argument("--window-ms", type=float, metavar="MS", help="window length (default 50)")
     p.add_argument("--stride-ms", type=float, metavar="MS", help="window stride (default: the window length)")
+    p.add_argument("--viewer", type=Path, metavar="FILE.rrd",
+                   help="also record the camera path and map for the rerun viewer (off by default)")
     p.add_argument("--zenoh", action=argparse.BooleanOptionalAction, default=True,
                    help="publish poses, keyframes and the map over zenoh (default on, loopback)")
     add_zenoh_arguments(p)
@@ -84,6 +86,7 @@ def build_runner(
     predictor=None,
     progress=None,
     origin_us: int | None = None,
+    viewer_path: Path | None = None,
 ) -> Runner:
     """The runner for one sensor: voxelizer at the model's grid, windower, reconstruction.
 
@@ -99,7 +102,12 @@ def build_runner(
     run = cfg.get("run", {})
     settings = RunSettings(live=live, queue_size=int(run.get("queue_size", 4)),
                            flush_s=float(run.get("flush_s", 5.0)), delta_every=int(run.get("delta_every", 1)))
-    return Runner(recon, vox, windower, out_dir, settings, publisher=publisher, progress=progress)
+    viewer = None
+    if viewer_path is not None:
+        from ..io.viewer import RerunRecording
+
+        viewer = RerunRecording(viewer_path, vox.grid_camera.K, (mc.width, mc.height))
+    return Runner(recon, vox, windower, out_dir, settings, publisher=publisher, progress=progress, viewer=viewer)
 
 
 def execute(
@@ -134,7 +142,8 @@ def execute(
             bar.update(0)
 
         runner = build_runner(cfg, camera, args.out, live=live, rectify_map=rectify_map,
-                              publisher=publisher, predictor=predictor, progress=progress, origin_us=origin_us)
+                              publisher=publisher, predictor=predictor, progress=progress, origin_us=origin_us,
+                              viewer_path=args.viewer)
         try:
             summary = runner.run(chunks, t_end_us)
         finally:
