@@ -101,8 +101,32 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         write_shard(Path(tmp) / "shard_00000.h5", [bank])
         pps = pairs_per_second(Path(tmp))
+        step = training_step_seconds(Path(tmp))
     print(f"training pairs from shards (batch 8, augmented, 1 process): {pps:,.0f} pairs/s "
           f"= {pps / 8:,.1f} batches of 8 per second")
+    print(f"one tiny training step (batch 8, fwd + bwd + AdamW, 1 thread): {step:.2f} s = {8 / step:.1f} pairs/s; "
+          f"data ready at {pps / (8 / step):.1f}x the rate training consumes it (floor 3x)")
+
+
+def training_step_seconds(root: Path, steps: int = 6) -> float:
+    """Median wall time of one fine-tuning step of the tiny model on batches from ``root``."""
+    from event3r_stream.model import build_model, load_model_config
+    from event3r_stream.training.losses import conf_regr3d_loss
+
+    model = build_model(load_model_config("tiny"))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    loader = torch.utils.data.DataLoader(PairDataset(root, min_overlap=0.1, min_events=0), batch_size=8, shuffle=True)
+    batch = next(iter(loader))
+
+    def step() -> None:
+        out1, out2 = model(batch["vox1"], batch["vox2"])
+        loss, _ = conf_regr3d_loss(out1, out2, batch, 0.2)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    step()  # warm-up
+    return _median_time(step, steps)
 
 
 if __name__ == "__main__":
