@@ -21,22 +21,27 @@ EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 
 
-def command_modules() -> dict[str, ModuleType]:
-    """Subcommand name (module name with ``_`` as ``-``) -> module, in name order."""
-    found = {}
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda i: i.name):
-        if not info.name.startswith("_"):
-            found[info.name.replace("_", "-")] = importlib.import_module(f"{commands.__name__}.{info.name}")
-    return found
+def command_names() -> list[str]:
+    """Subcommand names (module names with ``_`` as ``-``), in order, without importing them."""
+    infos = sorted(pkgutil.iter_modules(commands.__path__), key=lambda i: i.name)
+    return [i.name.replace("_", "-") for i in infos if not i.name.startswith("_")]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_modules(names: list[str] | None = None) -> dict[str, ModuleType]:
+    """Subcommand name -> its module (all of them, or only ``names``)."""
+    return {name: importlib.import_module(f"{commands.__name__}.{name.replace('-', '_')}")
+            for name in (command_names() if names is None else names)}
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every subcommand, or of ``only`` (then only its module is imported: a
+    command starts without loading what the others need)."""
     parser = argparse.ArgumentParser(
         prog="event3r-stream", description="Streaming 3D reconstruction from event cameras (Event3R)."
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name, module in command_modules().items():
+    for name, module in command_modules(None if only is None else [only]).items():
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
@@ -52,7 +57,9 @@ def main(argv: list[str] | None = None) -> int:
 
     SIGTERM is treated like Ctrl-C, so that every command flushes its outputs before it exits.
     """
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(chosen if chosen in command_names() else None)
     args = parser.parse_args(argv)
     previous = None
     if threading.current_thread() is threading.main_thread():
