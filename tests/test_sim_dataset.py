@@ -71,18 +71,38 @@ def test_sample_layout_and_unlabeled_mode(bank):
 
 def test_augmentations_swap_and_mirror_views(bank):
     plain = PairDataset([bank], augment=False, min_overlap=0.2, min_events=0)
-    aug = PairDataset([bank], augment=True, min_overlap=0.2, min_events=0, seed=3)
+    aug = PairDataset([bank], augment=True, min_overlap=0.2, min_events=0, seed=3, max_zoom=1.0)
     seen = set()
     for k in range(len(aug)):
         ref, s = plain[k], aug[k]
         d = s["depth1"].numpy()
-        options = {"same": ref["depth1"].numpy(), "swapped": ref["depth2"].numpy(),
-                   "mirrored": ref["depth1"].numpy()[:, ::-1], "both": ref["depth2"].numpy()[:, ::-1]}
+        options = {(view, fx): ref[view].numpy()[:, ::-1 if fx else 1] for view in ("depth1", "depth2")
+                   for fx in (0, 1)}
         match = [name for name, o in options.items() if np.array_equal(o, d)]
         assert match
         seen.add(match[0])
         assert s["vox1"].abs().sum() > 0
     assert len(seen) >= 2  # the draws vary
+
+
+def test_zoom_augmentation_crops_to_a_longer_focal_length(bank):
+    plain = PairDataset([bank], augment=False, min_overlap=0.2, min_events=0)
+    aug = PairDataset([bank], augment=True, min_overlap=0.2, min_events=0, seed=4, max_zoom=1.5)
+    zoomed = 0
+    for epoch in range(3):
+        aug.set_epoch(epoch)
+        for k in range(len(aug)):
+            ref, s = plain[k], aug[k]
+            ratio = float(s["K"][0, 0] / ref["K"][0, 0])
+            assert 1.0 <= ratio <= 1.6
+            if ratio > 1.05:
+                zoomed += 1
+                # nearest resampling: every depth is one of the two views' own depths
+                source = np.union1d(ref["depth1"].numpy(), ref["depth2"].numpy())
+                assert np.isin(s["depth1"].numpy(), source).all()
+                assert s["vox1"].shape == ref["vox1"].shape
+    assert zoomed >= 2
+    # the geometry of zoomed pairs is checked by test_pair_pointmaps_satisfy_the_rigid_transform
 
 
 def test_shard_round_trip_and_folder(tmp_path, bank):

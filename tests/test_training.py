@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -150,12 +151,18 @@ def test_trainer_writes_logs_checkpoints_and_resumes(tmp_path):
     assert log["step"] == [1, 2, 3, 4]
     assert all(v > 0 for v in log["lr"])
     assert all(v > 0 for v in log["mbm"] + log["contrastive"])
-    # resume: the step count and optimizer state continue
+    with open(tmp_path / "log.csv", "a") as fh:  # a row logged after last.pt, lost by an interruption
+        fh.write("5" + "," * (len(read_log(tmp_path / "log.csv")) - 1) + "\n")
+    # resume: the step count and optimizer state continue, the lost row is dropped
     more = Trainer(build_model(tiny()), quick_config("finetune-mbm", steps=6), train, val, tmp_path, progress=False)
     more.resume(tmp_path / "last.pt")
     assert more.step == 4 and len(more.optimizer.state) > 0
     more.fit()
-    assert read_log(tmp_path / "log.csv")["step"][-2:] == [5, 6]
+    log = read_log(tmp_path / "log.csv")
+    assert log["step"] == [1, 2, 3, 4, 5, 6]
+    best = load_checkpoint(tmp_path / "best.pt")  # the weights of the lowest validation AbsRel
+    assert best["metrics"]["val_absrel"] == pytest.approx(np.nanmin(log["val_absrel"]), rel=1e-5)
+    assert more.best_absrel == best["metrics"]["val_absrel"]
     assert load_checkpoint(tmp_path / "model.pt")["step"] == 6
 
 

@@ -1,9 +1,10 @@
 """``event3r-stream train-default``: the one command that makes the shipped checkpoint.
 
 Training data (``make-dataset``, fixed seed) -> the validation set -> stage 1 MBM pretraining ->
-stage 2 fine-tuning from it -> ``eval-model`` on the validation set -> the weights copied into
-``event3r_stream/checkpoints/tiny.pt`` with a manifest entry (config, data seed, steps, budgets,
-validation figures, sha256). Every step is resumable: finished steps are skipped, an
+stage 2 fine-tuning from it (its checkpoint of lowest held-out AbsRel, ``best.pt``, is the result:
+the small training set is memorised late in the run) -> ``eval-model`` on the validation set -> the
+weights copied into ``event3r_stream/checkpoints/tiny.pt`` with a manifest entry (config, data
+seed, steps, budgets, validation figures, sha256). Every step is resumable: finished steps are skipped, an
 interrupted training stage continues from its ``last.pt``.
 """
 
@@ -23,10 +24,10 @@ HELP = "make the default checkpoint: data, MBM pretraining, fine-tuning, validat
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, default=Path("data"), help="folder for train/ and val/ (default data)")
     p.add_argument("--runs", type=Path, default=Path("runs/default"), help="folder of the two training runs")
-    p.add_argument("--sequences", type=int, default=240, help="training sequences to simulate (default 240)")
+    p.add_argument("--sequences", type=int, default=328, help="training sequences to simulate (default 328)")
     p.add_argument("--seed", type=int, default=0, help="data seed (default 0)")
     p.add_argument("--pretrain-minutes", type=float, default=10.0)
-    p.add_argument("--finetune-minutes", type=float, default=100.0)
+    p.add_argument("--finetune-minutes", type=float, default=60.0)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda")
     p.add_argument("--no-ship", action="store_true", help="stop after validation; leave the package as it is")
@@ -47,7 +48,8 @@ def _stage(args: argparse.Namespace, stage: str, minutes: float, init: Path | No
     elif init is not None:
         argv += ["--init", str(init)]
     _call(argv)
-    return out / "model.pt"
+    best = out / "best.pt"  # the fine-tuning's lowest held-out AbsRel (pretraining has none)
+    return best if best.is_file() else out / "model.pt"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_ship:
         from ..training.checkpoint import ship_checkpoint
 
-        steps = {s: load_checkpoint(args.runs / s / "model.pt")["step"] for s in ("pretrain", "finetune")}
+        steps = {"pretrain": load_checkpoint(pre)["step"], "finetune": load_checkpoint(fine)["step"],
+                 "finetune_run": load_checkpoint(args.runs / "finetune" / "model.pt")["step"]}
         info = {"data": {"sequences": args.sequences, "seed": args.seed}, "steps": steps,
                 "minutes": {"pretrain": args.pretrain_minutes, "finetune": args.finetune_minutes},
                 "validation": validation, "recipe": "event3r-stream train-default"}

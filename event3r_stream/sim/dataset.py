@@ -14,15 +14,21 @@ sample the dict of ARCHITECTURE.md "Internal interfaces"::
 
 (``labeled=False`` gives ``vox1``, ``vox2`` only, for MBM pretraining.) Pointmaps are computed on
 the fly from depth, ``K`` and the poses. Augmentations keep the geometry right: swapping the
-views, a horizontal flip (x negated: ``K``'s ``cx`` mirrored and the relative pose conjugated by
-``diag(-1, 1, 1, 1)``), polarity flip, time reversal (bins reversed, polarity negated), and
-voxel-level event dropout and noise.
+views; a zoomed crop (a longer focal length: the crop resized back to the grid, ``K`` scaled and
+shifted, the voxels scaled down by the crop's area as fewer sensor pixels feed each cell); a
+horizontal flip (x negated: ``K``'s ``cx`` mirrored and the relative pose conjugated by
+``diag(-1, 1, 1, 1)``); a gain on the event counts; polarity flip, time reversal (bins reversed,
+polarity negated), and voxel-level event dropout and noise. There is no vertical flip: "lower in
+the image is nearer" holds for an upright camera over a floor and is worth keeping. Without the
+zoom, the default set (a few thousand windows) is memorised within a few thousand steps: the
+held-out error rises while the training error falls.
 """
 
 from __future__ import annotations
 
 import os
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -33,7 +39,58 @@ from ..errors import InputError
 from ..voxel import normalize_voxels
 from .shards import Bank
 
+GAIN_RANGE = (0.5, 2.0)  # event-count gain, drawn log-uniformly
 _FLIP = np.diag([-1.0, 1.0, 1.0, 1.0])
+
+
+@dataclass(frozen=True)
+class ViewChange:
+    """A geometric augmentation of a pair (the same for both views): a crop, then a mirror."""
+
+    crop: tuple[int, int, int, int] | None  # y0, x0, height, width on the grid; None: no zoom
+    flip_x: bool = False
+
+    @staticmethod
+    def draw(rng: np.random.Generator, height: int, width: int, max_zoom: float) -> "ViewChange":
+        """Zoom in [1, max_zoom] half of the time, the mirror half of the time."""
+        crop = None
+        if max_zoom > 1.0 and rng.random() < 0.5:
+            z = rng.uniform(1.0, max_zoom)
+            h, w = max(2, round(height / z)), max(2, round(width / z))
+            crop = (int(rng.integers(0, height - h + 1)), int(rng.integers(0, width - w + 1)), h, w)
+        return ViewChange(crop, bool(rng.random() < 0.5))
+
+    def grid(self, a: np.ndarray, mode: str) -> np.ndarray:
+        """Apply to an array ``(..., H, W)``: ``bilinear`` for voxels (scaled by the crop's area),
+        ``nearest`` for depth maps."""
+        H, W = a.shape[-2:]
+        if self.crop is not None:
+            y0, x0, h, w = self.crop
+            t = torch.from_numpy(np.ascontiguousarray(a[..., y0:y0 + h, x0:x0 + w], dtype=np.float32))
+            t = t.reshape(1, -1, h, w)
+            if mode == "bilinear":
+                t = torch.nn.functional.interpolate(t, size=(H, W), mode="bilinear", align_corners=False)
+                t = t * (h * w / (H * W))
+            else:
+                t = torch.nn.functional.interpolate(t, size=(H, W), mode="nearest-exact")
+            a = t.reshape(*a.shape[:-2], H, W).numpy()
+        return a[..., ::-1] if self.flip_x else a
+
+    def intrinsics(self, K: np.ndarray, height: int, width: int) -> np.ndarray:
+        """``K`` of the changed grid (pixel centres at integers)."""
+        K = K.copy()
+        if self.crop is not None:
+            y0, x0, h, w = self.crop
+            sx, sy = width / w, height / h
+            K[0, 0], K[0, 2] = K[0, 0] * sx, (K[0, 2] - x0 + 0.5) * sx - 0.5
+            K[1, 1], K[1, 2] = K[1, 1] * sy, (K[1, 2] - y0 + 0.5) * sy - 0.5
+        if self.flip_x:
+            K[0, 2] = width - 1 - K[0, 2]
+        return K
+
+    def pose(self, T_12: np.ndarray) -> np.ndarray:
+        """The relative pose in the mirrored frames (a zoom leaves it as it is)."""
+        return _FLIP @ T_12 @ _FLIP if self.flip_x else T_12
 
 
 class _ShardReader:
@@ -72,6 +129,7 @@ class PairDataset(torch.utils.data.Dataset):
         holdout_fraction: float = 0.05,
         seed: int = 0,
         sequence_fraction: float = 1.0,
+        max_zoom: float = 1.5,
     ):
         """``source``: a ``make-dataset`` folder, one shard file, or a list of in-memory banks.
 
@@ -79,12 +137,14 @@ class PairDataset(torch.utils.data.Dataset):
         sequences, chosen by name). ``normalize`` is the Voxelizer's (``none`` or ``nonzero``).
         ``sequence_fraction`` keeps that share of the (split's) sequences, chosen by another hash
         of the name: the label-efficiency experiments fine-tune on 10% of the labeled pairs.
+        ``max_zoom``: the largest zoom of the crop augmentation (1 turns it off).
         """
         if split not in ("all", "train", "holdout"):
             raise ValueError(f"split must be all, train or holdout, got {split!r}")
         if normalize not in ("none", "nonzero"):
             raise ValueError(f"normalize must be none or nonzero, got {normalize!r}")
         self.labeled, self.augment, self.normalize, self.seed = labeled, augment, normalize, seed
+        self.max_zoom = float(max_zoom)
         self.epoch = 0
         self._banks: list[Bank] | None = None
         self._reader: _ShardReader | None = None
@@ -149,29 +209,26 @@ class PairDataset(torch.utils.data.Dataset):
             i, j = j, i
         vox1 = self._window(s, i, "vox").astype(np.float32)
         vox2 = self._window(s, j, "vox").astype(np.float32)
-        flip = self.augment and rng.random() < 0.5
+        H, W = vox1.shape[-2:]
+        change = ViewChange.draw(rng, H, W, self.max_zoom) if self.augment else ViewChange(None)
         if self.augment:
             sign = -1.0 if rng.random() < 0.5 else 1.0  # polarity flip
             if rng.random() < 0.5:  # time reversal: bins reversed, polarity negated
                 vox1, vox2, sign = vox1[::-1], vox2[::-1], -sign
-            vox1, vox2 = _dropout_noise(vox1 * sign, rng), _dropout_noise(vox2 * sign, rng)
-        if flip:
-            vox1, vox2 = vox1[..., ::-1], vox2[..., ::-1]
+            gain = sign * float(np.exp(rng.uniform(*np.log(GAIN_RANGE))))
+            vox1 = _dropout_noise(change.grid(vox1, "bilinear") * gain, rng)
+            vox2 = _dropout_noise(change.grid(vox2, "bilinear") * gain, rng)
         if self.normalize == "nonzero":
             vox1, vox2 = normalize_voxels(vox1), normalize_voxels(vox2)
-        out = {"vox1": torch.from_numpy(np.ascontiguousarray(vox1)),
-               "vox2": torch.from_numpy(np.ascontiguousarray(vox2))}
+        out = {"vox1": torch.from_numpy(np.ascontiguousarray(vox1, dtype=np.float32)),
+               "vox2": torch.from_numpy(np.ascontiguousarray(vox2, dtype=np.float32))}
         if not self.labeled:
             return out
-        T_wc, K = self._meta[s][2], self._meta[s][3].copy()
-        d1 = self._window(s, i, "depth").astype(np.float32)
-        d2 = self._window(s, j, "depth").astype(np.float32)
-        T_12 = np.linalg.inv(T_wc[i]) @ T_wc[j]
-        if flip:
-            d1, d2 = d1[:, ::-1], d2[:, ::-1]
-            K[0, 2] = d1.shape[1] - 1 - K[0, 2]
-            T_12 = _FLIP @ T_12 @ _FLIP
-        out.update(pair_geometry(d1, d2, K, T_12))
+        T_wc, K = self._meta[s][2], self._meta[s][3]
+        d1 = change.grid(self._window(s, i, "depth").astype(np.float32), "nearest")
+        d2 = change.grid(self._window(s, j, "depth").astype(np.float32), "nearest")
+        T_12 = change.pose(np.linalg.inv(T_wc[i]) @ T_wc[j])
+        out.update(pair_geometry(d1, d2, change.intrinsics(K, H, W), T_12))
         return out
 
 

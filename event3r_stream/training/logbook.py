@@ -19,16 +19,28 @@ COLUMNS = [
 class CsvLog:
     """Appends rows to a CSV file with the columns :data:`COLUMNS` (an existing file keeps its own)."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, after_step: int | None = None):
+        """``after_step``: a resumed run's step; rows logged past it (work lost when the run was
+        interrupted after its last checkpoint) are dropped so the steps stay increasing."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.path.is_file() and self.path.stat().st_size:
             with open(self.path, newline="") as fh:
-                self.columns = next(csv.reader(fh))
+                rows = list(csv.reader(fh))
+            self.columns = rows[0]
+            if after_step is not None:
+                self._keep_until(rows, after_step)
         else:
             self.columns = list(COLUMNS)
             with open(self.path, "w", newline="") as fh:
                 csv.writer(fh).writerow(self.columns)
+
+    def _keep_until(self, rows: list[list[str]], step: int) -> None:
+        col = self.columns.index("step")
+        kept = [rows[0]] + [r for r in rows[1:] if r and int(float(r[col])) <= step]
+        if len(kept) < len(rows):
+            with atomic_path(self.path) as tmp, open(tmp, "w", newline="") as fh:
+                csv.writer(fh).writerows(kept)
 
     def write(self, row: dict[str, Any]) -> None:
         with open(self.path, "a", newline="") as fh:

@@ -10,8 +10,10 @@
   reads its share of the data (DistributedSampler), rank 0 writes logs and checkpoints, and the
   time-budget stop is agreed on by all ranks.
 - Run folder: ``last.pt`` (+ ``.sha256``, full training state, for ``resume``), ``model.pt``
-  (+ ``.sha256``, weights and config, for the Predictor), ``log.csv``, ``curves.png``.
-- Validation every ``val_every`` steps: the stage's loss on held-out batches and, when labeled,
+  (+ ``.sha256``, weights and config, for the Predictor), ``best.pt`` (the weights of the lowest
+  validation AbsRel so far, labeled stage), ``log.csv``, ``curves.png``.
+- Validation every ``val_every`` steps: the stage's loss on ``val_batches`` batches of held-out
+  pairs spread evenly over the whole held-out set (the same pairs every time) and, when labeled,
   view 1's depth AbsRel (median-scaled per frame) next to the constant-depth AbsRel of the same
   frames.
 """
@@ -30,7 +32,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler, Subset
 from tqdm import tqdm
 
 from ..model.checkpoint import load_checkpoint
@@ -45,7 +47,7 @@ from ..metrics import constant_depth_metrics, depth_metrics
 from .losses import conf_regr3d_loss
 from .objectives import FinetuneObjective, PretrainObjective
 
-LAST, FINAL, LOG, CURVES = "last.pt", "model.pt", "log.csv", "curves.png"
+LAST, FINAL, BEST, LOG, CURVES = "last.pt", "model.pt", "best.pt", "log.csv", "curves.png"
 
 
 @dataclass(frozen=True)
@@ -141,6 +143,7 @@ class Trainer:
             self.runner = torch.compile(self.runner)
         self.step, self.elapsed, self.epoch = 0, 0.0, 0
         self.metrics: dict[str, float] = {}
+        self.best_absrel = math.inf
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.loop.seed * 1000 + dist_info.rank)
 
     # -- state ---------------------------------------------------------------------------------
@@ -155,7 +158,7 @@ class Trainer:
             state["train"] = {
                 "config": self.cfg.to_dict(), "optimizer": self.optimizer.state_dict(),
                 "mbm": None if self.mbm is None else self.mbm.state_dict(),
-                "elapsed_s": self.elapsed, "epoch": self.epoch,
+                "elapsed_s": self.elapsed, "epoch": self.epoch, "best_absrel": self.best_absrel,
                 "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else {},
             }
         return state
@@ -176,10 +179,18 @@ class Trainer:
             self.scaler.load_state_dict(tr["scaler"])
         self.step, self.elapsed, self.epoch = int(data["step"]), float(tr["elapsed_s"]), int(tr["epoch"])
         self.metrics = dict(data.get("metrics", {}))
+        self.best_absrel = float(tr.get("best_absrel", math.inf))
 
     def save(self, name: str, full: bool) -> None:
         if self.dist.main:
             save_checkpoint(self.out / name, self.state(full))
+
+    def keep_best(self) -> None:
+        """Save ``best.pt`` when the validation AbsRel is the lowest so far (early stopping's pick)."""
+        absrel = self.metrics.get("val_absrel", math.nan)
+        if absrel < self.best_absrel:
+            self.best_absrel = absrel
+            self.save(BEST, full=False)
 
     # -- data ----------------------------------------------------------------------------------
 
@@ -261,14 +272,14 @@ class Trainer:
         if self.val_set is None or len(self.val_set) == 0:
             return {}
         self.objective.eval()
-        loader = DataLoader(self.val_set, batch_size=self.cfg.loop.batch_size, shuffle=False, num_workers=0)
+        bs = self.cfg.loop.batch_size
+        picks = np.unique(np.linspace(0, len(self.val_set) - 1, self.cfg.loop.val_batches * bs).astype(np.int64))
+        loader = DataLoader(Subset(self.val_set, picks.tolist()), batch_size=bs, shuffle=False, num_workers=0)
         sums: dict[str, float] = {}
         rel, const, n = [], [], 0
         rng = torch.random.get_rng_state()
         torch.manual_seed(12345)  # the same masks and augmentations at every validation
-        for i, raw in enumerate(loader):
-            if i >= self.cfg.loop.val_batches:
-                break
+        for raw in loader:
             batch = self.prepare(raw, train=False)
             with torch.autocast(self.device.type, dtype=self.amp[1], enabled=self.amp[0]):
                 if self.cfg.stage == "pretrain":
@@ -296,7 +307,7 @@ class Trainer:
         loop = self.cfg.loop
         if not loop.steps and not loop.minutes:
             raise ValueError("set a step budget (steps) or a time budget (minutes)")
-        log = CsvLog(self.out / LOG) if self.dist.main else None
+        log = CsvLog(self.out / LOG, after_step=self.step) if self.dist.main else None
         bar = tqdm(total=loop.steps or None, initial=self.step, disable=not (self.dist.main and self.show_progress),
                    desc=f"{self.cfg.stage}", unit="step", dynamic_ncols=True)
         data = self.batches()
@@ -312,6 +323,7 @@ class Trainer:
                 validate = self.step % loop.val_every == 0
                 if validate:
                     self.metrics = self.validate() if self.dist.main else {}
+                    self.keep_best()
                     row.update(self.metrics)
                 if log is not None and (self.step % loop.log_every == 0 or validate):
                     log.write(row)
@@ -323,6 +335,7 @@ class Trainer:
                 self.save(LAST, full=True)
         if self.step % loop.val_every:
             self.metrics = self.validate() if self.dist.main else {}
+            self.keep_best()
             if log is not None:
                 log.write({"step": self.step, "epoch": self.epoch, "elapsed_s": self.elapsed, **self.metrics})
         self.save(FINAL, full=False)
