@@ -29,18 +29,24 @@ if TYPE_CHECKING:
 NORMALIZATIONS = ("none", "nonzero")
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _splat(x, y, t, p, cell_of_pixel, sensor_w, t0, scale, bins, out):  # pragma: no cover - compiled
-    """Add every event to ``out`` (cells x bins, pixel-major) with the paper's bilinear time kernel."""
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
+def _splat(x, y, t, p, cell_of_pixel, identity, sensor_w, t0, scale, bins, out):  # pragma: no cover - compiled
+    """Add every event to ``out`` (cells x bins, pixel-major) with the paper's bilinear time kernel.
+
+    ``identity``: the cell of a pixel is its own index (no lookup: one random access less).
+    The time is computed in float32 relative to ``t0`` (exact for windows up to 16 s).
+    """
     last = bins - 1
+    top, sc = np.float32(bins), np.float32(scale)
     for k in range(t.shape[0]):
-        c = cell_of_pixel[np.int32(y[k]) * sensor_w + np.int32(x[k])]
-        ts = (t[k] - t0) * scale
-        if c < 0 or ts < -1.0 or ts >= bins:
+        pix = np.int32(y[k]) * sensor_w + np.int32(x[k])
+        c = pix if identity else cell_of_pixel[pix]
+        ts = np.float32(t[k] - t0) * sc
+        if c < 0 or ts < np.float32(-1.0) or ts >= top:
             continue
-        n0 = np.int32(np.floor(ts))
+        n0 = np.int32(ts + np.float32(1.0)) - 1  # floor, as ts >= -1
         pk = np.float32(p[k])
-        w = pk * np.float32(ts - n0)  # weight of bin n0 + 1; bin n0 gets pk - w
+        w = pk * (ts - np.float32(n0))  # weight of bin n0 + 1; bin n0 gets pk - w
         base = c * bins + n0
         if n0 >= 0:
             out[base] += pk - w
@@ -79,6 +85,7 @@ class Voxelizer:
         self.grid_camera = camera.on_grid(self.grid)
         self.pixel_index = self._pixel_index(rectify_map)
         self._cell32 = self.pixel_index.astype(np.int32)
+        self._identity = bool(np.array_equal(self.pixel_index, np.arange(self.pixel_index.size)))
         self._scratch = threading.local()
         self._torch_index: dict[str, "torch.Tensor"] = {}
 
@@ -117,7 +124,7 @@ class Voxelizer:
         if acc is None:
             acc = self._scratch.acc = np.empty(cells * T, dtype=np.float32)
         acc.fill(0.0)
-        _splat(events.x, events.y, events.t, events.p, self._cell32, self.camera.width,
+        _splat(events.x, events.y, events.t, events.p, self._cell32, self._identity, self.camera.width,
                int(t0_us), (T - 1) / dt_us, T, acc)
         out = np.ascontiguousarray(acc.reshape(self.height, self.width, T).transpose(2, 0, 1))
         return normalize_voxels(out) if self.normalize == "nonzero" else out
