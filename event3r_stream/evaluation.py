@@ -123,6 +123,7 @@ def evaluate_pairs(predictor, rec: Recording, spec: PairSpec = PairSpec()) -> di
     """Two-view depth and relative-pose errors of ``predictor`` on ``rec`` (see module docstring)."""
     from .mapping import geometry
 
+    noise = geometry.PairNoise(min_conf=1.0)  # every pixel, weighted by confidence (as the pipeline)
     _require(rec, "depth")
     _require(rec, "poses")
     mc = predictor.config
@@ -145,7 +146,7 @@ def evaluate_pairs(predictor, rec: Recording, spec: PairSpec = PairSpec()) -> di
             ba = geometry.PairOutput(p["pts2"][0], p["conf2"][0], p["pts1_in_2"][0], p["conf1_in_2"][0])
             T_12 = np.linalg.inv(T_w[a]) @ T_w[b]
             try:
-                S = geometry.relative_sim3(ab, ba).S
+                S = geometry.relative_sim3(ab, ba, noise).S
                 T_pred = np.eye(4)
                 T_pred[:3, :3], T_pred[:3, 3] = S.R, S.t
                 rel.append(metrics.relative_pose_errors(T_pred, T_12) | {"gap": gap})

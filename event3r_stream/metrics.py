@@ -73,12 +73,22 @@ def align(ref_rows: np.ndarray, est_rows: np.ndarray, max_diff: float = 0.01, co
 
     Returns ``(ref, aligned, R, t, s)``: the associated evo trajectories (the estimate aligned,
     a copy) and the alignment ``p -> s R p + t`` that maps estimate coordinates onto the reference.
+    An estimate whose positions span no plane (it stood still: tracking never started) has no
+    Umeyama alignment; it is moved onto the reference's centroid instead (R = I, s = 1).
     """
     from evo.core import sync
+    from evo.core.geometry import GeometryException
 
     ref, est = sync.associate_trajectories(evo_trajectory(ref_rows), evo_trajectory(est_rows), max_diff=max_diff)
     aligned = copy.deepcopy(est)
-    R, t, s = aligned.align(ref, correct_scale=correct_scale)
+    try:
+        R, t, s = aligned.align(ref, correct_scale=correct_scale)
+    except GeometryException:
+        R, s = np.eye(3), 1.0
+        t = ref.positions_xyz.mean(axis=0) - est.positions_xyz.mean(axis=0)
+        T = np.eye(4)
+        T[:3, 3] = t
+        aligned.transform(T)
     return ref, aligned, R, t, float(s)
 
 

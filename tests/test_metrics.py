@@ -52,6 +52,16 @@ def test_ate_is_zero_for_a_similarity_transformed_trajectory():
     assert m["rpe_rot_deg_rmse"] == pytest.approx(0.0, abs=1e-6)
 
 
+def test_ate_of_an_estimate_that_never_moved_is_the_spread_of_the_reference():
+    t = np.linspace(0, 2, 40)
+    pos = np.column_stack([np.cos(t), np.sin(t), 0.1 * t])
+    q = Rotation.from_euler("z", t[:, None]).as_quat()
+    still = _tum(t, np.zeros_like(pos), np.tile([0.0, 0.0, 0.0, 1.0], (40, 1)))
+    m = metrics.trajectory_metrics(_tum(t, pos, q), still)  # no Umeyama alignment exists
+    spread = np.sqrt(np.mean(np.sum((pos - pos.mean(axis=0)) ** 2, axis=1)))
+    assert m["ate_rmse"] == pytest.approx(spread) and m["scale"] == 1.0
+
+
 def test_ate_equals_a_known_residual_that_alignment_cannot_remove():
     # Cube corners, each pushed along x by d * (sign product): the push has zero mean and no
     # rotational or scale moment, so the best rigid alignment is the identity and ATE = d.
