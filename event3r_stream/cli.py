@@ -9,12 +9,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import pkgutil
-import signal
 import sys
-import threading
 from types import ModuleType
 
-from . import __version__, commands
+from . import __version__, commands, interrupts
 from .errors import InputError
 
 EXIT_BAD_INPUT = 2
@@ -48,10 +46,6 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-def _raise_interrupt(*_: object) -> None:
-    raise KeyboardInterrupt
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the process exit code.
 
@@ -61,20 +55,15 @@ def main(argv: list[str] | None = None) -> int:
     chosen = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(chosen if chosen in command_names() else None)
     args = parser.parse_args(argv)
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
-        return int(args._run(args) or 0)
+        with interrupts.handled():
+            return int(args._run(args) or 0)
     except InputError as exc:
         print(f"event3r-stream {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"event3r-stream {args.command}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

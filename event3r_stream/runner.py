@@ -23,6 +23,7 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from . import interrupts
 from .camera import GridFit
 from .events import Events
 from .io import outputs
@@ -151,9 +152,11 @@ class Runner:
         try:
             while (item := self.queue.get()) is not None:
                 self._process(*item)
+                interrupts.check()  # a Ctrl-C whose KeyboardInterrupt was dropped (interrupts module)
                 if time.perf_counter() - last_flush > self.settings.flush_s:
                     self.flush()
                     last_flush = time.perf_counter()
+            interrupts.check()
             if self._source_error is not None:
                 raise self._source_error
         except KeyboardInterrupt:

@@ -113,3 +113,26 @@ def test_every_subcommand_has_help(capsys):
             main([name, "--help"])
         assert done.value.code == 0
         assert f"usage: event3r-stream {name}" in capsys.readouterr().out
+
+
+def test_an_interrupt_dropped_by_a_callback_is_still_seen_by_check():
+    import os
+    import signal
+    import time
+
+    from event3r_stream import interrupts
+
+    before = signal.getsignal(signal.SIGTERM)
+    with interrupts.handled():
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(2)  # the handler runs here and raises
+        except KeyboardInterrupt:
+            pass  # swallowed, as Python does inside a weakref callback or __del__
+        with pytest.raises(KeyboardInterrupt):
+            interrupts.check()
+    assert signal.getsignal(signal.SIGTERM) is before
+    with interrupts.handled(raise_interrupt=False):
+        interrupts.check()  # the flag starts clear
+        os.kill(os.getpid(), signal.SIGINT)  # sets the flag, raises nothing
+        assert interrupts.wait(2)

@@ -3,22 +3,20 @@
 Joins late by querying ``event3r/<run>/map`` and ``/trajectory``, then follows the map deltas
 and poses; writes ``DIR/map.ply`` and ``DIR/trajectory.tum`` atomically every ``--save-every``
 seconds and once more on exit (Ctrl-C, SIGTERM, ``--duration``, ``--until-finished``).
-Ctrl-C and SIGTERM only set a flag that the follow loop checks: an exception raised at an
-arbitrary point could leave the listener's lock held and hang the final save.
+Ctrl-C and SIGTERM only set a flag that the follow loop polls (:mod:`event3r_stream.interrupts`):
+an exception raised at an arbitrary point could leave the listener's lock held and hang the final
+save.
 """
 
 from __future__ import annotations
 
 import argparse
-import signal
-import threading
 import time
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 from tqdm import tqdm
 
+from .. import interrupts
 from ..io import outputs
 from ..io.listener import RunListener
 from ..io.transport import CLIENT, add_zenoh_arguments, open_session, session_config
@@ -37,28 +35,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p, role=CLIENT)
 
 
-@contextmanager
-def _stop_on_signals() -> Iterator[threading.Event]:
-    """An event set by SIGINT or SIGTERM while the block runs (handlers restored after it)."""
-    stop = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
-        yield stop
-        return
-    signums = (signal.SIGINT, signal.SIGTERM)
-    previous = [signal.signal(s, lambda *_: stop.set()) for s in signums]
-    try:
-        yield stop
-    finally:
-        for s, handler in zip(signums, previous):
-            signal.signal(s, handler)
-
-
 def run(args: argparse.Namespace) -> int:
-    with _stop_on_signals() as stop:
-        return _listen(args, stop)
+    with interrupts.handled(raise_interrupt=False):
+        return _listen(args)
 
 
-def _listen(args: argparse.Namespace, stop: threading.Event) -> int:
+def _listen(args: argparse.Namespace) -> int:
     session = open_session(session_config(args))
     listener = RunListener(session, args.run, fetch_timeout_s=args.join_timeout)
     saver = _Saver(args.out, listener)
@@ -71,8 +53,8 @@ def _listen(args: argparse.Namespace, stop: threading.Event) -> int:
                   f"{st['trajectory']} poses")
         else:
             print(f"run {args.run!r} does not answer on {listener.keys.map} yet; waiting for it")
-        _follow(args, listener, saver, started, stop)
-        if stop.is_set():
+        _follow(args, listener, saver, started)
+        if interrupts.wait(0):
             print("stopping")
     finally:
         listener.wait_idle(2.0)
@@ -87,11 +69,10 @@ def _listen(args: argparse.Namespace, stop: threading.Event) -> int:
     return 0
 
 
-def _follow(args: argparse.Namespace, listener: RunListener, saver: _Saver, started: float,
-            stop: threading.Event) -> None:
+def _follow(args: argparse.Namespace, listener: RunListener, saver: _Saver, started: float) -> None:
     last_save = time.monotonic()
     with tqdm(desc=f"listen {args.run}", unit=" poses", dynamic_ncols=True) as bar:
-        while not stop.wait(0.2):
+        while not interrupts.wait(0.2):
             st = listener.stats()
             bar.update(st["poses"] - bar.n)
             bar.set_postfix(map=st["map_points"], kf=len(listener.keyframes), gaps=st["map_gaps"], refresh=False)
