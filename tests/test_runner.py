@@ -1,6 +1,7 @@
 """The streaming runner end to end: a simulated sequence, a real Event3R (randomly initialised:
-the plumbing is what is tested here; accuracy is tested with the shipped model in
-test_demo.py), real gtsam, real zenoh on loopback."""
+the plumbing is what is tested here; the shipped model's accuracy is in test_shipped_model.py,
+the mapping loop's ATE with right pointmaps in test_mapping_pipeline.py), real gtsam, real zenoh
+on loopback."""
 
 from __future__ import annotations
 
