@@ -84,7 +84,10 @@ class RunListener:
 
     Subscriber callbacks only enqueue raw payloads; one worker thread decodes and applies them,
     so zenoh's threads are never held. Malformed payloads are counted and skipped. A map delta
-    that does not follow on triggers a fetch of the whole map from ``event3r/<run>/map``; a gap
+    that does not follow on triggers a fetch of the whole map from ``event3r/<run>/map``, and so
+    does a map version announced by a heartbeat that has not arrived by the next heartbeat (the
+    last deltas were lost, or they were sent before this listener's subscription reached the
+    run: no later delta would reveal the gap); a gap
     in the pose sequence (or poses before any trajectory came) triggers a fetch of
     ``event3r/<run>/trajectory``.
     """
@@ -242,8 +245,14 @@ class RunListener:
         elif kind == "status":
             status = wire.decode(data, key, wire.Status)
             with self._lock:
+                announced = self.status.map_version if self.status is not None else 0
                 self.status = status
                 self.counts["statuses"] += 1
+                lost_tail = self.mirror.version < announced
+            if lost_tail:
+                with self._lock:
+                    self.counts["map_gaps"] += 1
+                self._fetch("map", rate_limited=True)
 
     def _handle_delta(self, delta: wire.MapDelta) -> None:
         with self._lock:

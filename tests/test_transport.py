@@ -96,6 +96,16 @@ def test_late_subscriber_gets_the_whole_map_through_the_queryable(served, client
         assert listener.counts["map_gaps"] == 0 and listener.counts["map_fetches"] == 1
 
 
+def test_listener_that_missed_the_last_deltas_catches_up_from_the_heartbeat(served, client):
+    pub, store, _ = served
+    publish_changes(pub, store, 4)  # before anyone listens, and no later delta reveals the gap
+    assert pub.flush()
+    with RunListener(client, "served", refetch_interval_s=0.1) as listener:
+        assert wait_until(lambda: listener.stats()["map_version"] == store.version)
+        store.assert_same(listener.map())
+        assert listener.counts["map_gaps"] >= 1 and listener.counts["map_fetches"] >= 1
+
+
 class TcpRelay:
     """A TCP forwarder between a zenoh client and the hub whose link the test can cut and restore."""
 
