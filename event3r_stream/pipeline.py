@@ -48,6 +48,7 @@ class TrackingConfig:
     cached_encodings: int = 4  # keyframe encodings kept; older ones are re-encoded on demand
     voxel_fraction: float = 0.01  # fusion voxel size relative to the first keyframe's median depth
     min_conf: float = 1.5
+    fit_stride: int = 2  # relative poses and overlap from every n-th pixel in each direction
     keyframe: KeyframePolicy = field(default_factory=KeyframePolicy)
     loop: LoopConfig = field(default_factory=LoopConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -126,7 +127,7 @@ class Reconstruction:
         kf = self.current
         stored = self.fmap.keyframe(kf)[0]
         try:
-            rel = geometry.keyframe_relative(ab, ba, pts_a=stored)
+            rel = self._relative(ab, ba, stored)
         except ValueError:  # too few confident pixels: no measurement
             rel = None
         self.motion.predict(t_s)
@@ -139,8 +140,7 @@ class Reconstruction:
             return self._recover(vox, enc, t_s, index, S_wc, rel, ba)
         if not gate.accepted:
             return self._predicted(index, t_s, kf)
-        new, _ = self.config.keyframe.decide(rel, geometry.overlap_fraction(ab.pts2, ab.conf2, self.K, self.size))
-        if new:
+        if self._wants_keyframe(ab, rel):
             revisit = self._revisit(enc, t_s, index, kf)
             if revisit is not None:
                 return revisit
@@ -168,10 +168,10 @@ class Reconstruction:
                 continue
             ab, ba = self._pair(self._encoding(cand), enc)
             try:
-                rel = geometry.keyframe_relative(ab, ba, pts_a=self.fmap.keyframe(cand)[0])
+                rel = self._relative(ab, ba, self.fmap.keyframe(cand)[0])
             except ValueError:
                 continue
-            if self.config.keyframe.decide(rel, geometry.overlap_fraction(ab.pts2, ab.conf2, self.K, self.size))[0]:
+            if self._wants_keyframe(ab, rel):
                 continue
             moved: tuple[int, ...] = ()
             link = self._verify(cand, self._encoding(kf), self.fmap.keyframe(kf)[0])  # S_{kf,cand}
@@ -200,7 +200,7 @@ class Reconstruction:
             if closure is not None:
                 ab_m, ba_m = self._pair(self._encoding(closure.match), enc)
                 try:
-                    rel_m = geometry.keyframe_relative(ab_m, ba_m, pts_a=self.fmap.keyframe(closure.match)[0])
+                    rel_m = self._relative(ab_m, ba_m, self.fmap.keyframe(closure.match)[0])
                     measured, ba = {closure.match: rel_m}, ba_m
                     S_wc = self.graph.pose(closure.match) @ rel_m.S
                 except ValueError:
@@ -215,7 +215,10 @@ class Reconstruction:
     def _first_keyframe(self, ab: geometry.PairOutput) -> None:
         index, t_s, vox, enc = self._pending
         self._pending = None
-        depth = geometry.median_depth(ab.pts1, ab.conf1, self.config.min_conf)
+        try:
+            depth = geometry.median_depth(ab.pts1, ab.conf1, self.config.min_conf)
+        except ValueError:  # no confident pixel yet: the voxel size in units of the first pointmap
+            depth = 1.0
         voxel = self.config.voxel_fraction * (depth if np.isfinite(depth) and depth > 0 else 1.0)
         self.fmap = FusionMap(FusionConfig(**{**self.config.fusion.__dict__, "voxel_size": voxel}))
         self.keyframes[0] = _Keyframe(0, index, t_s, vox.astype(np.float16), enc)
@@ -241,7 +244,7 @@ class Reconstruction:
             if rel is None:
                 ab_o, ba_o = self._pair(self._encoding(other), enc)
                 try:
-                    rel = geometry.keyframe_relative(ab_o, ba_o, self.fmap.keyframe(other)[0], ba.pts1)
+                    rel = self._relative(ab_o, ba_o, self.fmap.keyframe(other)[0], ba.pts1)
                 except ValueError:
                     continue
             self.graph.add_between(other, n, rel)
@@ -270,9 +273,22 @@ class Reconstruction:
         """``S_{query,candidate}`` from the pair (query window, candidate keyframe), or None."""
         ab, ba = self._pair(enc, self._encoding(candidate))
         try:
-            return geometry.keyframe_relative(ab, ba, pts_query, self.fmap.keyframe(candidate)[0])
+            return self._relative(ab, ba, pts_query, self.fmap.keyframe(candidate)[0])
         except ValueError:
             return None
+
+    def _relative(self, ab, ba, pts_a: np.ndarray | None, pts_b: np.ndarray | None = None) -> geometry.RelativePose:
+        """``geometry.keyframe_relative`` over the configured pixel grid and confidence."""
+        n = self.config.fit_stride
+        sub = lambda pts: None if pts is None else pts[::n, ::n]  # noqa: E731
+        return geometry.keyframe_relative(ab.subsampled(n), ba.subsampled(n), sub(pts_a), sub(pts_b),
+                                          geometry.PairNoise(min_conf=self.config.min_conf))
+
+    def _wants_keyframe(self, ab: geometry.PairOutput, rel: geometry.RelativePose) -> bool:
+        """The keyframe policy on a window measured against a keyframe (``ab`` = (keyframe, window))."""
+        sub = ab.subsampled(self.config.fit_stride)  # the window's pixels tested, in the whole keyframe image
+        overlap = geometry.overlap_fraction(sub.pts2, sub.conf2, self.K, self.size, self.config.min_conf)
+        return self.config.keyframe.decide(rel, overlap)[0]
 
     def _encoding(self, kf: int):
         k = self.keyframes[kf]

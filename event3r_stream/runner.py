@@ -10,6 +10,10 @@ voxelizes, runs :class:`~event3r_stream.pipeline.Reconstruction` and feeds the s
 
 Outputs are rewritten atomically every ``flush_s`` seconds and at the end; Ctrl-C or SIGTERM
 stops the run after the current window and still writes every file for what was processed.
+
+While a run lasts, numpy's BLAS is held to one thread: the mapping side only does small linear
+algebra (3x3 SVDs, few-thousand-point fits), and OpenBLAS worker threads that busy-wait between
+calls take the cores from torch's threads (measured: 113 -> 59 ms per tracked window, 2 cores).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from . import interrupts
 from .camera import GridFit
@@ -149,6 +154,7 @@ class Runner:
         source = threading.Thread(target=self._produce, args=(chunks, t_end_us), name="event-source", daemon=True)
         source.start()
         last_flush = time.perf_counter()
+        blas = threadpool_limits(limits=1, user_api="blas")
         try:
             while (item := self.queue.get()) is not None:
                 self._process(*item)
@@ -163,6 +169,7 @@ class Runner:
             self.interrupted = True
             raise
         finally:
+            blas.restore_original_limits()
             self.stop.set()
             summary = self.flush()
             if self.publisher is not None:

@@ -144,6 +144,13 @@ class PairOutput:
                 raise ValueError(f"PairOutput.{name}: expected {pts.shape[:2]}, got {c.shape}")
             object.__setattr__(self, name, c)
 
+    def subsampled(self, step: int) -> "PairOutput":
+        """Every ``step``-th pixel in each direction (pose fits need far fewer than all)."""
+        if step == 1:
+            return self
+        return PairOutput(self.pts1[::step, ::step], self.conf1[::step, ::step],
+                          self.pts2[::step, ::step], self.conf2[::step, ::step])
+
 
 @dataclass(frozen=True)
 class RelativePose:

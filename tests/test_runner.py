@@ -18,6 +18,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from threadpoolctl import threadpool_info
 
 from event3r_stream.cli import main
 from event3r_stream.commands._pipeline import build_runner
@@ -139,6 +140,20 @@ def test_live_mode_fed_faster_than_inference_drops_oldest_windows_with_a_bounded
     assert summary["windows"] + summary["dropped_windows"] + summary["skipped_windows"] == 16
     assert max(queued) <= 2
     assert len(outputs.read_trajectory(tmp_path / "live" / "trajectory.tum")) == summary["windows"]
+
+
+def test_numpy_blas_runs_on_one_thread_during_a_run_only(sequence, checkpoint, tmp_path):
+    cfg = load_config("pipeline", "default")
+    predictor = Predictor.from_checkpoint(checkpoint, device="cpu")
+    blas_threads = lambda: {p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"}  # noqa: E731
+    before = blas_threads()
+    with open_recording(sequence) as rec:
+        runner = build_runner(cfg, rec.camera, tmp_path / "blas", live=False, predictor=predictor)
+        seen = []
+        runner.progress = lambda windows, stream_s: seen.append(blas_threads())
+        runner.run(replay(rec, 0, 300_000))
+    assert seen and all(s == {1} for s in seen)
+    assert blas_threads() == before
 
 
 def test_late_subscriber_gets_the_whole_map_and_trajectory_over_zenoh(sequence, checkpoint, tmp_path):

@@ -160,3 +160,14 @@ def test_sequence_fraction_keeps_a_fixed_share_of_the_sequences(bank):
     assert [m[1] for m in tenth._meta] == [m[1] for m in again._meta]  # deterministic
     assert {m[1] for m in tenth._meta} <= {m[1] for m in half._meta}  # nested subsets
     assert len(tenth) * 10 == len(full)
+
+
+def test_parallax_is_the_baseline_over_the_first_views_median_depth(bank):
+    ds = PairDataset([bank], augment=False, min_overlap=0.2, min_events=0)
+    expected = []
+    for k in range(len(ds)):
+        s = ds[k]
+        depth = s["depth1"].numpy()
+        expected.append(np.linalg.norm(s["T_12"].numpy()[:3, 3]) / np.median(depth[depth > 0]))
+    np.testing.assert_allclose(ds.parallax(), expected, rtol=1e-5)
+    assert ds.parallax().max() > 0

@@ -21,7 +21,7 @@ from event3r_stream.training.logbook import read_log
 from event3r_stream.training.losses import conf_regr3d_loss
 from event3r_stream.training.mbm import MaskedBinModeling, MBMSettings
 from event3r_stream.training.objectives import LossWeights, PretrainObjective
-from event3r_stream.training.trainer import Trainer, lr_at
+from event3r_stream.training.trainer import Dist, Trainer, epoch_sampler, lr_at
 from synthetic_pairs import PlanePairs, plane_pair
 
 W, H = 64, 48
@@ -127,6 +127,37 @@ def test_schedule_warms_up_then_decays_to_the_floor():
     assert lr_at(o.warmup_steps, 0.0, cfg) == pytest.approx(o.lr)
     assert lr_at(10**6, 0.5, cfg) == pytest.approx(o.lr * (o.min_lr_ratio + (1 - o.min_lr_ratio) / 2))
     assert lr_at(10**6, 1.0, cfg) == pytest.approx(o.lr * o.min_lr_ratio)
+
+
+class Parallaxes(torch.utils.data.Dataset):
+    """Pairs that only know their parallax (what ``epoch_sampler`` reads)."""
+
+    def __init__(self, parallax: list[float]):
+        self.values = np.asarray(parallax)
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+    def __getitem__(self, index: int) -> int:
+        return index
+
+    def parallax(self) -> np.ndarray:
+        return self.values
+
+
+def test_parallax_cap_draws_pairs_in_proportion_to_their_clipped_parallax():
+    ds = Parallaxes([0.0, 0.01, 0.1, 0.4, 2.0])
+    loop = dataclasses.replace(load_train_config("finetune").loop, parallax_cap=0.4)
+    draws = np.concatenate([list(epoch_sampler(ds, loop, epoch, Dist())) for epoch in range(4000)])
+    expected = np.array([0.02, 0.02, 0.1, 0.4, 0.4])
+    np.testing.assert_allclose(np.bincount(draws, minlength=5) / len(draws), expected / expected.sum(), atol=0.01)
+    assert list(epoch_sampler(ds, loop, 3, Dist())) == list(epoch_sampler(ds, loop, 3, Dist()))  # seeded
+    uniform = dataclasses.replace(loop, parallax_cap=0.0)
+    assert sorted(epoch_sampler(ds, uniform, 0, Dist())) == [0, 1, 2, 3, 4]  # a plain shuffle
+    with pytest.raises(ValueError, match="single-process"):
+        epoch_sampler(ds, loop, 0, Dist(rank=0, world=2))
+    with pytest.raises(ValueError, match="parallax"):
+        epoch_sampler(PlanePairs(2, width=W, height=H), loop, 0, Dist())
 
 
 def test_train_config_rejects_unknown_keys():

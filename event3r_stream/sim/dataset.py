@@ -196,6 +196,19 @@ class PairDataset(torch.utils.data.Dataset):
             out[n] = np.linalg.norm(T[i, :3, 3] - T[j, :3, 3])
         return out
 
+    def parallax(self) -> np.ndarray:
+        """Baseline over scene depth of every pair (translation between the views over the median
+        depth of the first view): how visible the translation is, for weighting the draws."""
+        depth: dict[tuple[int, int], float] = {}
+        out = np.empty(len(self.pairs))
+        for n, (s, i, j) in enumerate(self.pairs):
+            if (s, i) not in depth:
+                d = self._window(s, i, "depth").astype(np.float32)
+                depth[(s, i)] = float(np.median(d[d > 0])) if (d > 0).any() else np.inf
+            T = self._meta[s][2]
+            out[n] = np.linalg.norm(T[i, :3, 3] - T[j, :3, 3]) / depth[(s, i)]
+        return out
+
     def _window(self, s: int, i: int, what: str) -> np.ndarray:
         k, name = self._meta[s][:2]
         if self._banks is not None:

@@ -44,6 +44,10 @@ class Loop:
     ckpt_every: int = 500
     workers: int = 0
     seed: int = 0
+    # 0: uniform draws. > 0: pairs drawn with probability proportional to their parallax
+    # (baseline / depth) clipped to [0.02, parallax_cap], so that translation is seen often
+    # (the simulated pairs' median parallax is 0.05: a model may learn to predict none).
+    parallax_cap: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler, Subset
+from torch.utils.data import (DataLoader, Dataset, DistributedSampler, RandomSampler, Sampler, Subset,
+                              WeightedRandomSampler)
 from tqdm import tqdm
 
 from ..model.checkpoint import load_checkpoint
@@ -40,7 +41,7 @@ from ..model.config import ModelConfig
 from ..model.event3r import Event3R
 from .augment import hflip, swap_views
 from .checkpoint import save_checkpoint
-from .config import TrainConfig
+from .config import Loop, TrainConfig
 from .logbook import CsvLog, plot_curves
 from .mbm import MaskedBinModeling
 from ..metrics import constant_depth_metrics, depth_metrics
@@ -101,6 +102,23 @@ def lr_at(step: int, progress: float, cfg: TrainConfig) -> float:
         return o.lr * (step + 1) / o.warmup_steps
     cos = 0.5 * (1 + math.cos(math.pi * min(max(progress, 0.0), 1.0)))
     return o.lr * (o.min_lr_ratio + (1 - o.min_lr_ratio) * cos)
+
+
+def epoch_sampler(dataset: Dataset, loop: Loop, epoch: int, dist_info: Dist) -> Sampler:
+    """The order of one epoch: this rank's share (DDP), draws weighted by parallax
+    (``loop.parallax_cap``), or a plain shuffle; seeded by ``loop.seed`` and ``epoch``."""
+    if loop.parallax_cap > 0:
+        if dist_info.world > 1:
+            raise ValueError("loop.parallax_cap: weighted draws are single-process only (no DistributedSampler)")
+        if not hasattr(dataset, "parallax"):
+            raise ValueError("loop.parallax_cap needs a training set that knows its pairs' parallax")
+        weights = torch.from_numpy(np.clip(dataset.parallax(), 0.02, loop.parallax_cap))
+        return WeightedRandomSampler(weights, len(dataset), generator=torch.Generator().manual_seed(loop.seed + epoch))
+    if dist_info.world > 1:
+        sampler = DistributedSampler(dataset, dist_info.world, dist_info.rank, seed=loop.seed)
+        sampler.set_epoch(epoch)
+        return sampler
+    return RandomSampler(dataset, generator=torch.Generator().manual_seed(loop.seed + epoch))
 
 
 class Trainer:
@@ -198,11 +216,7 @@ class Trainer:
         """Endless shuffled training batches on the device (a new order each epoch)."""
         loop = self.cfg.loop
         while True:
-            if self.dist.world > 1:
-                sampler = DistributedSampler(self.train_set, self.dist.world, self.dist.rank, seed=loop.seed)
-                sampler.set_epoch(self.epoch)
-            else:
-                sampler = RandomSampler(self.train_set, generator=torch.Generator().manual_seed(loop.seed + self.epoch))
+            sampler = epoch_sampler(self.train_set, loop, self.epoch, self.dist)
             if hasattr(self.train_set, "set_epoch"):  # per-epoch augmentation seeds (sim.dataset)
                 self.train_set.set_epoch(self.epoch)
             loader = DataLoader(self.train_set, batch_size=loop.batch_size, sampler=sampler, drop_last=True,
