@@ -1,17 +1,22 @@
 """The shipped checkpoint: it loads, matches its recorded SHA-256, and stays under the accuracy
 floor on a small validation sequence (a regression test: over the whole validation set it does
-not yet, see EVALUATION.md)."""
+not yet, see EVALUATION.md); with it in the loop, the pipeline's trajectory on that sequence
+beats a camera that never moved."""
 
 from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
+import numpy as np
 import pytest
 
+from event3r_stream import poses
+from event3r_stream.cli import main
 from event3r_stream.errors import InputError
 from event3r_stream.evaluation import PairSpec, evaluate_pairs
-from event3r_stream.io import open_recording
+from event3r_stream.io import open_recording, outputs
 from event3r_stream.model import Predictor
 from event3r_stream.model.checkpoint import MANIFEST, file_sha256, load_checkpoint, shipped_checkpoint
 from event3r_stream.sim.catalogue import lookup
@@ -42,10 +47,17 @@ def test_a_tampered_checkpoint_is_refused(tmp_path):
         load_checkpoint(path)
 
 
-@pytest.mark.slow
-def test_depth_on_a_validation_sequence_stays_under_the_floor(tmp_path):
-    path = tmp_path / "val.h5"
+@pytest.fixture(scope="module")
+def corridor(tmp_path_factory) -> Path:
+    """The first second of ``val_corridor_fast`` (fast forward motion, 346x260; ~1 min to simulate)."""
+    path = tmp_path_factory.mktemp("val") / "val.h5"
     simulate_file(lookup("val_corridor_fast", duration=1.0), path, progress=False)
+    return path
+
+
+@pytest.mark.slow
+def test_depth_on_a_validation_sequence_stays_under_the_floor(corridor):
+    path = corridor
     predictor = Predictor.from_checkpoint(shipped_checkpoint(), device="cpu")
     with open_recording(path) as rec:
         result = evaluate_pairs(predictor, rec, PairSpec(gaps=(1, 2), stride=2))
@@ -53,3 +65,20 @@ def test_depth_on_a_validation_sequence_stays_under_the_floor(tmp_path):
     assert depth["abs_rel"] <= ABS_REL_FLOOR and depth["delta1"] >= DELTA_FLOOR, depth
     assert depth["abs_rel"] < 0.5 * const["abs_rel"]  # clearly better than a constant depth
     assert result["relative_pose"]["rot_deg_median"] < 3.0  # measured 1.2 degrees
+
+
+@pytest.mark.slow
+def test_pipeline_with_the_shipped_model_beats_a_camera_that_never_moved(corridor, tmp_path):
+    """The stated bound: ATE (Sim(3)-aligned) under 0.8x that of a constant pose, the trivial
+    estimate, at the same stamps (measured 0.62x: 1.45 m against 2.36 m over a 7.9 m path). The
+    shipped model's translation is weak elsewhere (EVALUATION.md); this sequence has the most
+    parallax."""
+    out = tmp_path / "run"
+    assert main(["run", str(corridor), "--out", str(out), "--no-zenoh"]) == 0
+    assert main(["eval", str(out), "--gt", str(corridor)]) == 0
+    ate = json.loads((out / "eval" / "report.json").read_text())["run"]["trajectory"]["ate_rmse"]
+    stamps = outputs.read_trajectory(out / "trajectory.tum")[:, 0]
+    with open_recording(corridor) as rec:
+        xyz = poses.interpolate(rec.groundtruth.poses, stamps)[:, :3, 3]
+    standing_still = float(np.sqrt(((xyz - xyz.mean(0)) ** 2).sum(1).mean()))
+    assert ate < 0.8 * standing_still, (ate, standing_still)
