@@ -249,9 +249,8 @@ class RunListener:
                 self.status = status
                 self.counts["statuses"] += 1
                 lost_tail = self.mirror.version < announced
+                self.counts["map_gaps"] += lost_tail
             if lost_tail:
-                with self._lock:
-                    self.counts["map_gaps"] += 1
                 self._fetch("map", rate_limited=True)
 
     def _handle_delta(self, delta: wire.MapDelta) -> None:

@@ -180,6 +180,7 @@ class PairDataset(torch.utils.data.Dataset):
                             and float(meta.overlap[i, j]) >= min_overlap):
                         pairs.append((s, i, j))
         self.pairs = np.array(pairs, dtype=np.int64).reshape(-1, 3)
+        self._parallax: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -198,7 +199,10 @@ class PairDataset(torch.utils.data.Dataset):
 
     def parallax(self) -> np.ndarray:
         """Baseline over scene depth of every pair (translation between the views over the median
-        depth of the first view): how visible the translation is, for weighting the draws."""
+        depth of the first view): how visible the translation is, for weighting the draws.
+        Computed once (it reads every depth map)."""
+        if self._parallax is not None:
+            return self._parallax
         depth: dict[tuple[int, int], float] = {}
         out = np.empty(len(self.pairs))
         for n, (s, i, j) in enumerate(self.pairs):
@@ -207,6 +211,7 @@ class PairDataset(torch.utils.data.Dataset):
                 depth[(s, i)] = float(np.median(d[d > 0])) if (d > 0).any() else np.inf
             T = self._meta[s][2]
             out[n] = np.linalg.norm(T[i, :3, 3] - T[j, :3, 3]) / depth[(s, i)]
+        self._parallax = out
         return out
 
     def _window(self, s: int, i: int, what: str) -> np.ndarray:
