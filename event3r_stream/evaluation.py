@@ -149,7 +149,8 @@ def evaluate_pairs(predictor, rec: Recording, spec: PairSpec = PairSpec()) -> di
                 S = geometry.relative_sim3(ab, ba, noise).S
                 T_pred = np.eye(4)
                 T_pred[:3, :3], T_pred[:3, 3] = S.R, S.t
-                rel.append(metrics.relative_pose_errors(T_pred, T_12) | {"gap": gap})
+                rel.append(metrics.relative_pose_errors(T_pred, T_12)
+                           | {"gap": gap, "rot_deg_identity": metrics.relative_pose_errors(np.eye(4), T_12)["rot_deg"]})
             except ValueError:
                 pass
             if gap == spec.gaps[0] and len(examples) < 3 and a % (4 * spec.stride) == 0:
@@ -163,6 +164,8 @@ def evaluate_pairs(predictor, rec: Recording, spec: PairSpec = PairSpec()) -> di
     if rel:
         out["relative_pose"] = {
             "rot_deg_median": float(np.median([r["rot_deg"] for r in rel])),
+            # the error of predicting no rotation (the true angle): what "rot_deg" must beat
+            "rot_deg_identity_median": float(np.median([r["rot_deg_identity"] for r in rel])),
             "trans_dir_deg_median": float(np.nanmedian([r["trans_dir_deg"] for r in rel])),
             "pairs": len(rel),
         }

@@ -86,6 +86,7 @@ class _Keyframe:
     t_s: float
     vox: np.ndarray  # float16: kept to re-encode the keyframe when its encoding was dropped
     encoded: Any | None
+    first_quality: float | None = None  # of the first window measured against it (the policy's reference)
 
 
 class Reconstruction:
@@ -140,7 +141,9 @@ class Reconstruction:
             return self._recover(vox, enc, t_s, index, S_wc, rel, ba)
         if not gate.accepted:
             return self._predicted(index, t_s, kf)
-        if self._wants_keyframe(ab, rel):
+        if self.keyframes[kf].first_quality is None:
+            self.keyframes[kf].first_quality = rel.quality
+        if self._wants_keyframe(ab, rel, kf):
             revisit = self._revisit(enc, t_s, index, kf)
             if revisit is not None:
                 return revisit
@@ -171,7 +174,7 @@ class Reconstruction:
                 rel = self._relative(ab, ba, self.fmap.keyframe(cand)[0])
             except ValueError:
                 continue
-            if self._wants_keyframe(ab, rel):
+            if self._wants_keyframe(ab, rel, cand):
                 continue
             moved: tuple[int, ...] = ()
             link = self._verify(cand, self._encoding(kf), self.fmap.keyframe(kf)[0])  # S_{kf,cand}
@@ -284,11 +287,11 @@ class Reconstruction:
         return geometry.keyframe_relative(ab.subsampled(n), ba.subsampled(n), sub(pts_a), sub(pts_b),
                                           geometry.PairNoise(min_conf=self.config.min_conf))
 
-    def _wants_keyframe(self, ab: geometry.PairOutput, rel: geometry.RelativePose) -> bool:
-        """The keyframe policy on a window measured against a keyframe (``ab`` = (keyframe, window))."""
+    def _wants_keyframe(self, ab: geometry.PairOutput, rel: geometry.RelativePose, kf: int) -> bool:
+        """The keyframe policy on a window measured against keyframe ``kf`` (``ab`` = (keyframe, window))."""
         sub = ab.subsampled(self.config.fit_stride)  # the window's pixels tested, in the whole keyframe image
         overlap = geometry.overlap_fraction(sub.pts2, sub.conf2, self.K, self.size, self.config.min_conf)
-        return self.config.keyframe.decide(rel, overlap)[0]
+        return self.config.keyframe.decide(rel, overlap, self.keyframes[kf].first_quality)[0]
 
     def _encoding(self, kf: int):
         k = self.keyframes[kf]

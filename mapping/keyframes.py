@@ -24,14 +24,20 @@ class KeyframePolicy:
     min_overlap: float = 1 / 3  # share of the window's pixels seen confidently in the keyframe
     min_valid: float = 0.3  # share of confident pixels in the pair
     min_quality: float = 0.2  # RelativePose.quality
+    # ... and under this share of the keyframe's first measured quality: when the windows next to
+    # a keyframe already measure poorly, the model (not the baseline) limits the quality and a
+    # successor would measure no better (a new keyframe every window: unbounded memory)
+    quality_drop: float = 0.5
     max_translation: float = 0.25  # camera motion relative to the keyframe's median depth
     max_rotation: float = np.radians(20.0)
 
-    def decide(self, rel: RelativePose, overlap: float) -> tuple[bool, str]:
+    def decide(self, rel: RelativePose, overlap: float, reference: float | None = None) -> tuple[bool, str]:
         """``(new_keyframe, reason)`` for a window measured against the current keyframe.
 
         ``rel.S`` is ``S_kw`` (the window in the keyframe's frame), ``overlap`` from
-        ``geometry.overlap_fraction`` of the window's points in the keyframe's image.
+        ``geometry.overlap_fraction`` of the window's points in the keyframe's image,
+        ``reference`` the quality of the keyframe's first measurement (None: the quality test is
+        absolute).
         """
         depth_k = rel.S.s * rel.depth_b  # the scene depth in the keyframe's units
         moved = float(np.linalg.norm(rel.S.t)) / max(depth_k, 1e-12)
@@ -40,7 +46,7 @@ class KeyframePolicy:
             return True, f"overlap {overlap:.2f} < {self.min_overlap:.2f}"
         if rel.valid_fraction < self.min_valid:
             return True, f"confident share {rel.valid_fraction:.2f} < {self.min_valid:.2f}"
-        if rel.quality < self.min_quality:
+        if rel.quality < self.min_quality and (reference is None or rel.quality < self.quality_drop * reference):
             return True, f"quality {rel.quality:.2f} < {self.min_quality:.2f}"
         if moved > self.max_translation:
             return True, f"moved {moved:.2f} x depth > {self.max_translation:.2f}"

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from event3r_stream.training.augment import EventAugment, hflip, swap_views, time_shift
-from event3r_stream.training.losses import avg_dis_normalize, conf_regr3d_loss, regr3d
+from event3r_stream.training.losses import avg_dis_normalize, conf_regr3d_loss, regr3d, scale_invariant_depth_loss
 from synthetic_pairs import PlanePairs
 
 
@@ -106,3 +106,20 @@ def test_event_augment_is_seeded_and_changes_voxels_moderately():
     assert not torch.equal(a, vox)
     off = EventAugment(drop_max=0, jitter_max=0, polarity_flip=0, hot_pixels=0, noise=0)
     torch.testing.assert_close(off(vox), vox)
+
+
+def test_scale_invariant_depth_loss_ignores_scale_and_invalid_pixels_and_grows_with_error(batch):
+    depth, valid = batch["depth1"], batch["valid1"].bool()
+    assert float(scale_invariant_depth_loss(7.0 * depth, depth, valid)) < 1e-8
+    per_sample = torch.tensor([0.5, 2.0, 30.0])[:, None, None]
+    assert float(scale_invariant_depth_loss(per_sample * depth, depth, valid)) < 1e-8
+    wrong = depth.clone()
+    wrong[:, :, :8] = 100.0
+    masked = valid.clone()
+    masked[:, :, :8] = False
+    assert float(scale_invariant_depth_loss(wrong, depth, masked)) < 1e-8
+    assert float(scale_invariant_depth_loss(wrong, depth, valid)) > 0.1
+    noise = torch.exp(0.1 * torch.randn_like(depth))
+    small = float(scale_invariant_depth_loss(depth * noise, depth, valid))
+    assert small == pytest.approx(0.01, rel=0.3)  # variance of the log error: 0.1^2
+    assert float(scale_invariant_depth_loss(depth * noise**3, depth, valid)) > 5 * small

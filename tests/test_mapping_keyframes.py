@@ -46,6 +46,8 @@ def test_each_reason_triggers_a_keyframe() -> None:
     assert policy.decide(weak, overlap)[1].startswith("confident")
     poor = geo.RelativePose(rel.S, rel.sigmas, 0, 0, 0, rel.valid_fraction, 0, 0.05, rel.depth_b)
     assert policy.decide(poor, overlap)[1].startswith("quality")
+    assert policy.decide(poor, overlap, reference=0.4)[1].startswith("quality")  # fell from 0.4
+    assert policy.decide(poor, overlap, reference=0.08) == (False, "tracking")  # as poor as ever
     far = geo.RelativePose(Sim3(np.eye(3), [0, 0, 0.5 * rel.depth_b], 1.0), rel.sigmas, 0, 0, 0,
                            rel.valid_fraction, 0, rel.quality, rel.depth_b)
     assert policy.decide(far, overlap)[1].startswith("moved")

@@ -15,6 +15,7 @@ import torch
 from event3r_stream.mapping import synthetic
 from event3r_stream.metrics import trajectory_metrics
 from event3r_stream.poses import tum_rows
+from event3r_stream.mapping.keyframes import KeyframePolicy
 from event3r_stream.pipeline import KEYFRAME, PREDICTED, TRACKED, Reconstruction, TrackingConfig
 
 W, H, F = 32, 24, 26.0
@@ -85,3 +86,18 @@ def test_fit_stride_changes_the_pixels_not_the_answer(fit_stride):
 def test_a_threshold_above_the_confidence_gives_no_measurement():
     poses, _ = run(TrackingConfig(min_conf=1.5))
     assert {p.status for p in poses[2:]} == {PREDICTED}
+
+
+def test_a_quality_the_model_never_reaches_does_not_make_every_window_a_keyframe():
+    """A model whose relative poses are all below ``min_quality`` (the shipped one: 0.08-0.18
+    against 0.2) made a keyframe of every window: 486 keyframes after 8 looped minutes of the
+    demo. The quality test is relative to the keyframe's first window, so keyframes come from
+    motion and overlap only; without that reference every window is one."""
+    unreachable = KeyframePolicy(min_quality=1.01)
+    poses, recon = run(TrackingConfig(min_conf=1.0, keyframe=unreachable))
+    statuses = [p.status for p in poses]
+    assert 3 <= statuses.count(KEYFRAME) <= N / 4, statuses.count(KEYFRAME)
+    assert ate(poses)["ate_rmse"] < 0.02 * ate(poses)["path_length"]
+    always = KeyframePolicy(min_quality=1.01, quality_drop=float("inf"))  # the absolute test of before
+    poses, _ = run(TrackingConfig(min_conf=1.0, keyframe=always))
+    assert [p.status for p in poses].count(KEYFRAME) > 0.9 * N

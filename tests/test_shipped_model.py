@@ -64,13 +64,14 @@ def test_depth_on_a_validation_sequence_stays_under_the_floor(corridor):
     depth, const = result["depth"], result["depth_constant"]
     assert depth["abs_rel"] <= ABS_REL_FLOOR and depth["delta1"] >= DELTA_FLOOR, depth
     assert depth["abs_rel"] < 0.5 * const["abs_rel"]  # clearly better than a constant depth
-    assert result["relative_pose"]["rot_deg_median"] < 3.0  # measured 1.2 degrees
+    pose = result["relative_pose"]  # better than predicting no rotation (measured 1.18 against 1.43 degrees)
+    assert pose["rot_deg_median"] < pose["rot_deg_identity_median"], pose
 
 
 @pytest.mark.slow
 def test_pipeline_with_the_shipped_model_beats_a_camera_that_never_moved(corridor, tmp_path):
     """The stated bound: ATE (Sim(3)-aligned) under 0.8x that of a constant pose, the trivial
-    estimate, at the same stamps (measured 0.62x: 1.45 m against 2.36 m over a 7.9 m path). The
+    estimate, at the same stamps (measured 0.72x: 2.62 m against 3.62 m over an 11.9 m path). The
     shipped model's translation is weak elsewhere (EVALUATION.md); this sequence has the most
     parallax."""
     out = tmp_path / "run"

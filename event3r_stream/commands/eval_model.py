@@ -57,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
 def summarize(results: dict) -> dict:
     """Means over sequences of the per-sequence figures."""
     keys = [("depth", "abs_rel"), ("depth", "delta1"), ("depth_constant", "abs_rel"),
-            ("relative_pose", "rot_deg_median"), ("relative_pose", "trans_dir_deg_median")]
+            ("relative_pose", "rot_deg_median"), ("relative_pose", "rot_deg_identity_median"),
+            ("relative_pose", "trans_dir_deg_median")]
     out = {"sequences": len(results)}
     for group, key in keys:
         vals = [r[group][key] for r in results.values() if group in r and key in r[group]]

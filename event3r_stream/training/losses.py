@@ -4,6 +4,10 @@ Ground truth is in view 1's camera frame. Prediction and ground truth are each d
 own mean point distance over the valid pixels of both views (per sample), so the loss does not
 see a global scale. The per-pixel error ``l`` is the Euclidean distance; with confidence ``C``
 each view contributes ``mean over valid pixels of (C*l - alpha*log C)``.
+
+:func:`scale_invariant_depth_loss` is an optional extra term on view 1's depth (Eigen et al.'s
+scale-invariant log error): the 3D regression is dominated by far points, while the depth
+metrics (median-scaled AbsRel) weigh every pixel by its relative error.
 """
 
 from __future__ import annotations
@@ -49,3 +53,22 @@ def conf_regr3d_loss(
             total = total + (c * e - alpha * c.log()).mean()
             regr = regr + e.mean()
     return total, {"regr": regr.detach()}
+
+
+def scale_invariant_depth_loss(
+    pred_depth: torch.Tensor, gt_depth: torch.Tensor, valid: torch.Tensor, min_depth: float = 1e-3
+) -> torch.Tensor:
+    """Mean over samples of the variance of ``log(pred) - log(gt)`` over valid pixels ``(B,H,W)``.
+
+    Zero for any prediction that is the ground truth times a per-sample scale. Predicted depths
+    under ``min_depth`` (points behind the camera early in training) are clamped; the 3D
+    regression still pulls them forward.
+    """
+    valid = valid.bool() & (gt_depth > 0)
+    diff = torch.log(pred_depth.float().clamp(min=min_depth)) - torch.log(gt_depth.float().clamp(min=min_depth))
+    diff, valid = (diff * valid).flatten(1), valid.flatten(1)
+    n = valid.sum(1).clamp(min=1)
+    mean = diff.sum(1, keepdim=True) / n[:, None]
+    var = (((diff - mean) * valid) ** 2).sum(1) / n
+    has = valid.any(1)
+    return var[has].mean() if bool(has.any()) else pred_depth.new_zeros(())

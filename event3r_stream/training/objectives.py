@@ -3,7 +3,7 @@
 - :class:`PretrainObjective` (stage 1): MBM on unlabeled windows; only the temporal encoder and
   the MBM decoder learn (everything else is frozen, so DDP sees only those parameters).
 - :class:`FinetuneObjective` (stage 2): DUSt3R's confidence-weighted 3D regression on both
-  views, plus ``alpha L_MBM + lambda1 L_contrastive + lambda2 L_consistency`` when MBM is on
+  views, optionally a scale-invariant log-depth term on view 1 (``depth_weight``), plus ``alpha L_MBM + lambda1 L_contrastive + lambda2 L_consistency`` when MBM is on
   (the paper's joint loss); the clean temporal-encoder pass is shared with the main forward.
 
 Batches are dicts as ARCHITECTURE.md "Internal interfaces" gives them, already on the device.
@@ -18,7 +18,7 @@ from torch import nn
 
 from ..model.event3r import Event3R
 from .augment import EventAugment
-from .losses import conf_regr3d_loss
+from .losses import conf_regr3d_loss, scale_invariant_depth_loss
 from .mbm import MaskedBinModeling
 
 Logs = dict[str, torch.Tensor]
@@ -32,6 +32,7 @@ class LossWeights:
     mbm_alpha: float = 0.1  # weight of L_MBM in fine-tuning (1 in pretraining)
     lambda1: float = 1.0  # contrastive
     lambda2: float = 1.0  # consistency
+    depth_weight: float = 0.0  # scale-invariant log-depth term on view 1 (0: DUSt3R's loss alone)
 
     def mbm_total(self, terms: Logs, alpha: float) -> torch.Tensor:
         return alpha * terms["mbm"] + self.lambda1 * terms["contrastive"] + self.lambda2 * terms["consistency"]
@@ -77,6 +78,10 @@ class FinetuneObjective(nn.Module):
         out1, out2 = self.model.pair(e1, e2)
         loss, logs = conf_regr3d_loss(out1, out2, batch, self.weights.conf_alpha)
         logs["conf_loss"] = loss.detach()
+        if self.weights.depth_weight:
+            silog = scale_invariant_depth_loss(out1["pts3d"][..., 2], batch["depth1"], batch["valid1"])
+            loss = loss + self.weights.depth_weight * silog
+            logs["silog"] = silog.detach()
         if self.mbm is not None:
             vox = both_views(batch)
             terms = self.mbm.losses(
