@@ -149,8 +149,8 @@ def evaluate_pairs(predictor, rec: Recording, spec: PairSpec = PairSpec()) -> di
                 S = geometry.relative_sim3(ab, ba, noise).S
                 T_pred = np.eye(4)
                 T_pred[:3, :3], T_pred[:3, 3] = S.R, S.t
-                rel.append(metrics.relative_pose_errors(T_pred, T_12)
-                           | {"gap": gap, "rot_deg_identity": metrics.relative_pose_errors(np.eye(4), T_12)["rot_deg"]})
+                still = metrics.relative_pose_errors(np.eye(4), T_12)["rot_deg"]  # predicting no rotation
+                rel.append(metrics.relative_pose_errors(T_pred, T_12) | {"gap": gap, "rot_deg_identity": still})
             except ValueError:
                 pass
             if gap == spec.gaps[0] and len(examples) < 3 and a % (4 * spec.stride) == 0:

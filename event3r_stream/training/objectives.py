@@ -3,8 +3,9 @@
 - :class:`PretrainObjective` (stage 1): MBM on unlabeled windows; only the temporal encoder and
   the MBM decoder learn (everything else is frozen, so DDP sees only those parameters).
 - :class:`FinetuneObjective` (stage 2): DUSt3R's confidence-weighted 3D regression on both
-  views, optionally a scale-invariant log-depth term on view 1 (``depth_weight``), plus ``alpha L_MBM + lambda1 L_contrastive + lambda2 L_consistency`` when MBM is on
-  (the paper's joint loss); the clean temporal-encoder pass is shared with the main forward.
+  views, optionally a scale-invariant log-depth term on view 1 (``depth_weight``), plus
+  ``alpha L_MBM + lambda1 L_contrastive + lambda2 L_consistency`` when MBM is on (the paper's
+  joint loss); the clean temporal-encoder pass is shared with the main forward.
 
 Batches are dicts as ARCHITECTURE.md "Internal interfaces" gives them, already on the device.
 """
