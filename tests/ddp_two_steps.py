@@ -24,6 +24,7 @@ def main(out: str) -> None:
         trainer = Trainer(model, cfg, PlanePairs(8, width=64, height=48), PlanePairs(2, seed0=40, width=64, height=48),
                           out, device=device, dist_info=info, progress=False)
         trainer.fit()
+        trainer.close()
         flat = torch.cat([p.detach().flatten() for p in model.parameters()])
         gathered = [torch.zeros_like(flat) for _ in range(info.world)]
         dist.all_gather(gathered, flat)

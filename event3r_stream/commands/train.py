@@ -85,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
             except ValueError as exc:
                 raise InputError(last, str(exc)) from None
         metrics = trainer.fit()
+        trainer.close()
     if info.main:
         shown = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items())
         print(f"{cfg.stage}: {trainer.step} steps in {trainer.elapsed / 60:.1f} min; {shown}")

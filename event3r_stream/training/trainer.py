@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import os
 import time
@@ -316,6 +317,10 @@ class Trainer:
             out["val_absrel_const"] = float(np.nanmean(const))
         return out
 
+    def close(self) -> None:
+        """Drop the DDP wrapper (and its hold on the process group) once training is over."""
+        self.runner = self.objective
+
     def fit(self) -> dict[str, float]:
         """Train until the step or time budget is spent; returns the last validation metrics."""
         loop = self.cfg.loop
@@ -373,10 +378,18 @@ def init_from(model: Event3R, path: str | Path, strict: bool = True) -> list[str
 
 @contextlib.contextmanager
 def distributed_session(device: str = "auto") -> Iterator[tuple[Dist, torch.device]]:
-    """``setup_distributed`` and, on exit, leave the process group."""
+    """``setup_distributed`` and, on exit, leave the process group.
+
+    On a normal exit every rank first waits at a barrier, and the objects still holding the group
+    (a DDP wrapper's reducer) are collected before it is destroyed: gloo's worker threads torn down
+    during interpreter finalization abort the process (SIGABRT) instead of exiting.
+    """
     info, dev = setup_distributed(device)
     try:
         yield info, dev
+        if dist.is_initialized():
+            dist.barrier()
     finally:
+        gc.collect()
         if dist.is_initialized():
             dist.destroy_process_group()
