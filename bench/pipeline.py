@@ -8,7 +8,7 @@
    over and over, time-shifted, so that the camera keeps revisiting the same room and the map
    stops growing; RSS is sampled every simulated minute (floor: flat once the map stops growing).
 
-    .venv/bin/python bench/pipeline.py [--minutes 10] [--threads 2] [--checkpoint PATH]
+    .venv/bin/python bench/pipeline.py [--minutes 10] [--threads N] [--checkpoint PATH]
 """
 
 from __future__ import annotations
@@ -74,20 +74,21 @@ def looped(rec, minutes: float) -> Iterator[Events]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="length of the long stream (input minutes)")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the config's)")
     ap.add_argument("--checkpoint", default="default")
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     cfg = load_config("pipeline", "default")
-    cfg["model"] = {**cfg["model"], "checkpoint": args.checkpoint, "threads": args.threads, "device": "cpu"}
+    threads = cfg["model"]["threads"] if args.threads is None else args.threads
+    cfg["model"] = {**cfg["model"], "checkpoint": args.checkpoint, "threads": threads, "device": "cpu"}
     predictor = load_model(cfg)
     seq = demo_sequence(args.out)
     with open_recording(seq) as rec:
         ref = model_cost_ms(predictor, rec)
         runner = build_runner(cfg, rec.camera, args.out / "run", live=False, predictor=predictor, origin_us=0)
         s = runner.run(rec.chunks(), rec.time_range()[1] + 1)
-        print(f"offline run, {s['windows']} windows of 50 ms, tiny, {args.threads} threads:")
+        print(f"offline run, {s['windows']} windows of 50 ms, tiny, {threads} torch thread(s):")
         print(f"  realtime factor {s['realtime_factor']:.2f} (floor 1.0)")
         print(f"  compute per window p50 {s['compute_ms_p50']:.1f} ms, p95 {s['compute_ms_p95']:.1f} ms; "
               f"end-to-end latency p50 {s['latency_ms_p50']:.1f} ms, p95 {s['latency_ms_p95']:.1f} ms")

@@ -110,9 +110,17 @@ class Reconstruction:
 
     # --- the loop ------------------------------------------------------------------------
 
-    def step(self, vox: np.ndarray, t_s: float, index: int) -> WindowPose:
-        """Process one voxelized window (model grid) at its centre-bin time ``t_s``."""
-        enc = self.model.encode(vox)
+    def encode(self, vox: np.ndarray) -> Any:
+        """The window's encoding (the network's encoder only). It reads no state of the loop, so a
+        runner may call it from another thread, for the next window while ``step`` runs."""
+        return self.model.encode(vox)
+
+    def step(self, vox: np.ndarray, t_s: float, index: int, encoded: Any | None = None) -> WindowPose:
+        """Process one voxelized window (model grid) at its centre-bin time ``t_s``.
+
+        ``encoded``: the window's ``encode(vox)`` when it was computed ahead; else it is made here.
+        """
+        enc = self.encode(vox) if encoded is None else encoded
         if not self.keyframes:
             if self._pending is None:
                 self._pending = (index, t_s, vox, enc)
@@ -150,7 +158,9 @@ class Reconstruction:
             n, moved = self._add_keyframe(vox, enc, t_s, index, S_wc, {kf: rel}, ba)
             self.counts[KEYFRAME] += 1
             return WindowPose(index, t_s, self.graph.pose(n).T_wc, n, rel.quality, KEYFRAME, moved)
-        s = geometry.scale_between(ab.pts1, stored, (ab.conf1 >= self.config.min_conf).astype(float))
+        n = self.config.fit_stride  # the scale on the fit grid, as in the pose fit
+        s = geometry.scale_between(ab.pts1[::n, ::n], stored[::n, ::n],
+                                   (ab.conf1[::n, ::n] >= self.config.min_conf).astype(float))
         self.fmap.update_keyframe(kf, s * ab.pts1, ab.conf1)
         self.counts[TRACKED] += 1
         return WindowPose(index, t_s, S_wc.T_wc, kf, rel.quality, TRACKED)

@@ -1,11 +1,19 @@
 """The streaming runner: source -> windows -> voxels -> reconstruction -> files and zenoh.
 
-A source thread reads event chunks and cuts windows into a bounded queue; the main thread
-voxelizes, runs :class:`~event3r_stream.pipeline.Reconstruction` and feeds the sinks.
+Three threads, joined by bounded queues:
 
-- Offline (``live=False``) the source waits when the queue is full: no window is dropped.
-- Live (``live=True``) the source never waits: when inference falls behind and the queue is
-  full, the **oldest** queued window is dropped (keeping latency bounded and the newest data),
+1. the source reads event chunks and cuts windows into the window queue;
+2. the encoder voxelizes each window and runs the network's encoder on it (which depends on no
+   keyframe), handing it on through a one-slot queue;
+3. the main thread runs :class:`~event3r_stream.pipeline.Reconstruction` (the pair against the
+   current keyframe, poses, keyframes, fusion) and feeds the sinks.
+
+So the next window is encoded while the current one is paired and mapped: on a CPU that work
+lands on a second core (torch is held to one thread by ``[model] threads``; BENCHMARKS.md).
+
+- Offline (``live=False``) the source waits when the window queue is full: no window is dropped.
+- Live (``live=True``) the source never waits: when inference falls behind and the window queue
+  is full, the **oldest** queued window is dropped (keeping latency bounded and the newest data),
   counted in ``dropped_windows`` and published in the status.
 
 Outputs are rewritten atomically every ``flush_s`` seconds and at the end; Ctrl-C or SIGTERM
@@ -117,14 +125,15 @@ class Runner:
         self.sensor = voxelizer.camera
         self.rows: list[np.ndarray] = []
         self.latency_ms: list[float] = []  # window queued -> its pose out
-        self.compute_ms: list[float] = []  # voxelization + reconstruction step
+        self.compute_ms: list[float] = []  # voxelization + encoding + reconstruction step
         self.lock = threading.Lock()  # guards the reconstruction against zenoh's query threads
         self.queue = WindowQueue(settings.queue_size, drop_oldest=settings.live)
+        self.encoded = WindowQueue(1, drop_oldest=False)  # encoder -> main thread
         self.stop = threading.Event()
         self.events = 0
         self.stream_s = 0.0
         self.interrupted = False
-        self._source_error: BaseException | None = None
+        self._source_error: BaseException | None = None  # from the source or the encoder thread
         self._map_since = 0
         self._depth_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._t_first: float | None = None
@@ -145,6 +154,19 @@ class Runner:
         finally:
             self.queue.close()
 
+    def _encode(self) -> None:
+        try:
+            while (item := self.queue.get()) is not None and not self.stop.is_set():
+                window, queued_at = item
+                t0 = time.perf_counter()
+                vox = self.voxelizer(window.events, window.t0_us, window.dt_us)
+                enc = self.recon.encode(vox)
+                self.encoded.put((window, queued_at, vox, enc, time.perf_counter() - t0), self.stop)
+        except BaseException as exc:  # noqa: BLE001 - handed to the consumer thread
+            self._source_error = self._source_error or exc
+        finally:
+            self.encoded.close()
+
     def run(self, chunks: Iterable[Events], t_end_us: int | None = None) -> dict[str, Any]:
         """Process the whole source (or until interrupted); returns the summary written.
 
@@ -153,10 +175,11 @@ class Runner:
         self._wall0 = time.perf_counter()
         source = threading.Thread(target=self._produce, args=(chunks, t_end_us), name="event-source", daemon=True)
         source.start()
+        threading.Thread(target=self._encode, name="window-encoder", daemon=True).start()
         last_flush = time.perf_counter()
         blas = threadpool_limits(limits=1, user_api="blas")
         try:
-            while (item := self.queue.get()) is not None:
+            while (item := self.encoded.get()) is not None:
                 self._process(*item)
                 interrupts.check()  # a Ctrl-C whose KeyboardInterrupt was dropped (interrupts module)
                 if time.perf_counter() - last_flush > self.settings.flush_s:
@@ -180,11 +203,10 @@ class Runner:
 
     # --- per window ------------------------------------------------------------------------
 
-    def _process(self, window: EventWindow, queued_at: float) -> None:
+    def _process(self, window: EventWindow, queued_at: float, vox: np.ndarray, enc: Any, encode_s: float) -> None:
         t0 = time.perf_counter()
-        vox = self.voxelizer(window.events, window.t0_us, window.dt_us)
         with self.lock:
-            pose = self.recon.step(vox, window.t_ref_s, window.index)
+            pose = self.recon.step(vox, window.t_ref_s, window.index, encoded=enc)
             self.rows.append(tum_rows([pose.t_s], pose.T_wc)[0])
         self.events += len(window.events)
         if self._t_first is None:
@@ -192,9 +214,9 @@ class Runner:
         self.stream_s = window.t_end_us * 1e-6 - self._t_first
         now = time.perf_counter()
         self.latency_ms.append((now - queued_at) * 1e3)
-        self.compute_ms.append((now - t0) * 1e3)
+        self.compute_ms.append((now - t0 + encode_s) * 1e3)
         if self.publisher is not None:
-            self._publish(pose, now - t0)
+            self._publish(pose, now - t0 + encode_s)
         if self.viewer is not None:
             self._view(pose)
         if self.progress is not None:

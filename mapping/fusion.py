@@ -386,7 +386,7 @@ class FusionMap:
         mix = np.divide(c_new, total, out=np.zeros_like(total), where=total > 0)[..., None]
         new_pts = np.where(ok[..., None], old.pts + mix * (np.nan_to_num(pts) - old.pts), old.pts)
         new = self._keyframe(new_pts.astype(np.float32), total, old.pose)
-        self._commit([(old, new)])
+        self._commit([(old, new)], add_first=True)
         self._keyframes[kf] = new
 
     def remove_keyframe(self, kf: int) -> None:
@@ -446,10 +446,17 @@ class FusionMap:
             pts, conf = pts[inside], conf[inside]
         return keys, conf, pts
 
-    def _commit(self, changes: list[tuple[_Keyframe | None, _Keyframe | None]]) -> None:
-        """One new version: take out all old contributions (freeing emptied cells), then add the new."""
+    def _commit(self, changes: list[tuple[_Keyframe | None, _Keyframe | None]], add_first: bool = False) -> None:
+        """One new version: take out all old contributions (freeing emptied cells), then add the new.
+
+        ``add_first`` reverses the order, for a change that leaves most points in their cells (a
+        refined pointmap at the same pose): those cells then never empty, so they are not freed and
+        re-made (which fills the hash with tombstones and rebuilds it every few updates). Changes
+        that move points elsewhere take out first, so that the cells they leave are reused.
+        """
         self.version += 1
-        for sign, ks in ((-1, [old for old, _ in changes]), (1, [new for _, new in changes])):
+        steps = ((-1, [old for old, _ in changes]), (1, [new for _, new in changes]))
+        for sign, ks in steps[::-1] if add_first else steps:
             parts = [self._world(k) for k in ks if k is not None]
             if parts:
                 keys, w, pts = (np.concatenate(x) for x in zip(*parts))

@@ -79,31 +79,69 @@ def estimate_focal(
     return float(f)
 
 
+@dataclass(frozen=True)
+class Moments:
+    """Weighted first and second moments of correspondences ``dst ~ S.apply(src)``.
+
+    They are all a similarity fit needs (Umeyama's closed form and its residual), and they add:
+    the fit over two sets of correspondences is the fit over the sum of their moments.
+    """
+
+    w: float  # total weight
+    src: np.ndarray  # (3,) sum w * src
+    dst: np.ndarray  # (3,) sum w * dst
+    cross: np.ndarray  # (3, 3) sum w * dst src^T
+    src_sq: float  # sum w |src|^2
+    dst_sq: float  # sum w |dst|^2
+    n: int  # number of correspondences
+
+    @classmethod
+    def of(cls, src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> "Moments":
+        src = np.asarray(src, dtype=np.float64).reshape(-1, 3)
+        dst = np.asarray(dst, dtype=np.float64).reshape(-1, 3)
+        w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+        if src.shape != dst.shape or len(w) != len(src):
+            raise ValueError(f"umeyama: mismatched shapes {src.shape}, {dst.shape}, weights {w.shape}")
+        ws = src * w[:, None]
+        return cls(float(w.sum()), ws.sum(0), w @ dst, dst.T @ ws, float((ws * src).sum()),
+                   float(w @ (dst * dst).sum(1)), len(src))
+
+    def __add__(self, other: "Moments") -> "Moments":
+        return Moments(self.w + other.w, self.src + other.src, self.dst + other.dst, self.cross + other.cross,
+                       self.src_sq + other.src_sq, self.dst_sq + other.dst_sq, self.n + other.n)
+
+    def fit(self, with_scale: bool = True) -> tuple[Sim3, float]:
+        """Umeyama's weighted least-squares similarity and its weighted rms residual."""
+        if self.n < 3 or self.w <= 0:
+            raise ValueError("umeyama: needs at least 3 points with positive total weight")
+        mu_s, mu_d = self.src / self.w, self.dst / self.w
+        cov = self.cross / self.w - np.outer(mu_d, mu_s)
+        var_s = self.src_sq / self.w - mu_s @ mu_s
+        var_d = self.dst_sq / self.w - mu_d @ mu_d
+        U, D, Vt = np.linalg.svd(cov)
+        E = np.array([1.0, 1.0, np.sign(np.linalg.det(U) * np.linalg.det(Vt))])
+        R = (U * E) @ Vt
+        trace = float(D @ E)
+        s = trace / var_s if with_scale and var_s > _EPS else 1.0
+        if with_scale and not (var_s > _EPS and s > 0):
+            raise ValueError("umeyama: degenerate point set (all source points coincide)")
+        # mean |dst_c - s R src_c|^2 = var_d - 2 s tr(D E) + s^2 var_s (>= 0 up to rounding)
+        mse = max(var_d - 2.0 * s * trace + s * s * var_s, 0.0)
+        return Sim3(project_to_so3(R), mu_d - s * R @ mu_s, s), float(np.sqrt(mse))
+
+
 def umeyama(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None, with_scale: bool = True) -> Sim3:
     """Weighted least-squares similarity ``S`` with ``dst ~ S.apply(src)`` (Umeyama 1991).
 
-    ``src``, ``dst``: ``(N, 3)`` corresponding points; ``weights`` ``(N,)`` >= 0.
+    ``src``, ``dst``: ``(N, 3)`` corresponding points; ``weights`` ``(N,)`` >= 0. Both sets are
+    first shifted to their centroids, so that points far from the origin keep their precision.
     """
     src = np.asarray(src, dtype=np.float64).reshape(-1, 3)
     dst = np.asarray(dst, dtype=np.float64).reshape(-1, 3)
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
-    if src.shape != dst.shape or len(w) != len(src):
-        raise ValueError(f"umeyama: mismatched shapes {src.shape}, {dst.shape}, weights {w.shape}")
-    wsum = w.sum()
-    if len(src) < 3 or wsum <= 0:
-        raise ValueError("umeyama: needs at least 3 points with positive total weight")
-    w = w / wsum
-    mu_s, mu_d = w @ src, w @ dst
-    xs, xd = src - mu_s, dst - mu_d
-    cov = (xd * w[:, None]).T @ xs
-    U, D, Vt = np.linalg.svd(cov)
-    E = np.diag([1.0, 1.0, np.sign(np.linalg.det(U) * np.linalg.det(Vt))])
-    R = U @ E @ Vt
-    var_s = float(w @ (xs * xs).sum(1))
-    s = float(np.trace(np.diag(D) @ E) / var_s) if with_scale else 1.0
-    if not s > 0:
-        raise ValueError("umeyama: degenerate point set (all source points coincide)")
-    return Sim3(project_to_so3(R), mu_d - s * R @ mu_s, s)
+    c_s = src.mean(0) if len(src) else np.zeros(3)
+    c_d = dst.mean(0) if len(dst) else np.zeros(3)
+    S, _ = Moments.of(src - c_s, dst - c_d, weights).fit(with_scale)
+    return Sim3(S.R, S.t + c_d - S.s * S.R @ c_s, S.s)
 
 
 def scale_between(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> float:
@@ -215,21 +253,18 @@ def relative_sim3(ab: PairOutput, ba: PairOutput, noise: PairNoise = PairNoise()
     ma = _confident(ba.pts2, ba.conf2, noise.min_conf) & _confident(ab.pts1, ab.conf1, noise.min_conf)
     if mb.sum() < 3 or ma.sum() < 3:
         raise ValueError(f"relative_sim3: too few confident pixels ({int(ma.sum())} of a, {int(mb.sum())} of b)")
-    src_b, dst_b, w_b = ba.pts1[mb], ab.pts2[mb], ba.conf1[mb] * ab.conf2[mb]
-    src_a, dst_a, w_a = ba.pts2[ma], ab.pts1[ma], ba.conf2[ma] * ab.conf1[ma]
-    S_from_b = umeyama(src_b, dst_b, w_b)
-    S_from_a = umeyama(src_a, dst_a, w_a)
-    src, dst, w = np.concatenate([src_b, src_a]), np.concatenate([dst_b, dst_a]), np.concatenate([w_b, w_a])
-    S = umeyama(src, dst, w)
+    m_b = Moments.of(ba.pts1[mb], ab.pts2[mb], ba.conf1[mb] * ab.conf2[mb])
+    m_a = Moments.of(ba.pts2[ma], ab.pts1[ma], ba.conf2[ma] * ab.conf1[ma])
+    S_from_b, S_from_a = m_b.fit()[0], m_a.fit()[0]
+    S, rms = (m_b + m_a).fit()
 
-    depth_b = float(np.median(np.abs(ba.pts1[mb][:, 2])))
-    depth_a = float(np.median(np.abs(ab.pts1[ma][:, 2])))
+    depth_b = float(np.median(np.abs(ba.pts1[..., 2][mb])))
+    depth_a = float(np.median(np.abs(ab.pts1[..., 2][ma])))
     d = S_from_b.inverse() @ S_from_a  # maps b -> b, identity when the orders agree
     rot_d = float(np.linalg.norm(so3_log(d.R)))
     trans_d = float(np.linalg.norm(d.t)) / max(depth_b, _EPS)
     scale_d = abs(float(np.log(d.s)))
-    res = np.linalg.norm(S.apply(src) - dst, axis=1)
-    residual = float(np.sqrt((w * res**2).sum() / w.sum())) / max(depth_a, _EPS)
+    residual = rms / max(depth_a, _EPS)
     valid = float(mb.mean() + ma.mean()) / 2
 
     info = 1.0 / np.sqrt(max(valid, 1e-3))  # fewer confident pixels -> less information

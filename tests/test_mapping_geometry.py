@@ -49,6 +49,24 @@ def test_umeyama_recovers_known_sim3_from_noisy_weighted_points() -> None:
     assert max(rot_u, logs_u) > 5 * max(rot, logs)
 
 
+def test_moments_add_up_to_the_fit_over_both_sets_with_its_residual() -> None:
+    rng = np.random.default_rng(4)
+    S = random_sim3(rng)
+    src = rng.normal(size=(600, 3)) + [0.0, 0.0, 4.0]  # camera-frame-like: in front, off the origin
+    dst = S.apply(src) + rng.normal(size=src.shape) * 0.05
+    w = rng.uniform(0.5, 3.0, size=len(src))
+    a, b = slice(0, 200), slice(200, None)
+    joint, rms = (geo.Moments.of(src[a], dst[a], w[a]) + geo.Moments.of(src[b], dst[b], w[b])).fit()
+    np.testing.assert_allclose(joint.matrix(), geo.umeyama(src, dst, w).matrix(), atol=1e-9)
+    direct = np.sqrt((w * np.linalg.norm(joint.apply(src) - dst, axis=1) ** 2).sum() / w.sum())
+    assert rms == pytest.approx(direct, rel=1e-6)
+    assert 0.5 * 0.05 * np.sqrt(3) < rms < 2 * 0.05 * np.sqrt(3)  # the noise put in
+    # far from the origin: umeyama centres first and keeps its precision
+    far = np.array([3e5, -2e5, 1e5])
+    rot, trans, logs = S.distance(geo.umeyama(src + far, S.apply(src + far), w))
+    assert rot < 1e-8 and logs < 1e-8 and trans < 1e-6 * np.linalg.norm(S.apply(far))
+
+
 def test_umeyama_rejects_degenerate_input() -> None:
     with pytest.raises(ValueError, match="at least 3"):
         geo.umeyama(np.zeros((2, 3)), np.zeros((2, 3)))

@@ -28,6 +28,7 @@ from event3r_stream.io import open_recording, outputs
 from event3r_stream.io.listener import RunListener
 from event3r_stream.io.sources import replay
 from event3r_stream.io.transport import open_session, zenoh_config
+from event3r_stream.poses import tum_rows
 from event3r_stream.model import Predictor, build_model, load_model_config
 from event3r_stream.sim.catalogue import lookup
 from event3r_stream.sim.sequence import simulate_file
@@ -140,6 +141,41 @@ def test_live_mode_fed_faster_than_inference_drops_oldest_windows_with_a_bounded
     assert summary["windows"] + summary["dropped_windows"] + summary["skipped_windows"] == 16
     assert max(queued) <= 2
     assert len(outputs.read_trajectory(tmp_path / "live" / "trajectory.tum")) == summary["windows"]
+
+
+def test_encoding_ahead_on_its_own_thread_gives_the_poses_of_the_plain_loop(sequence, checkpoint, tmp_path):
+    cfg = load_config("pipeline", "default")
+    predictor = Predictor.from_checkpoint(checkpoint, device="cpu")
+    with open_recording(sequence) as rec:
+        runner = build_runner(cfg, rec.camera, tmp_path / "threads", live=False, predictor=predictor)
+        summary = runner.run(rec.chunks(), rec.time_range()[1] + 1)
+        fresh = build_runner(cfg, rec.camera, tmp_path / "plain", live=False, predictor=predictor)
+        plain = fresh.recon  # the same loop, each window encoded inside step
+        poses = [plain.step(fresh.voxelizer(w.events, w.t0_us, w.dt_us), w.t_ref_s, w.index)
+                 for w in fresh.windower.windows(rec.chunks(), rec.time_range()[1] + 1)]
+    rows = outputs.read_trajectory(tmp_path / "threads" / "trajectory.tum")
+    assert len(rows) == len(poses) == summary["windows"] == 15
+    np.testing.assert_allclose(rows, np.array([tum_rows([p.t_s], p.T_wc)[0] for p in poses]), atol=1e-6)
+    assert summary["tracking"] == plain.counts
+
+
+def test_an_error_on_the_encoder_thread_ends_the_run_with_it_and_keeps_the_outputs(sequence, checkpoint, tmp_path):
+    cfg = load_config("pipeline", "default")
+    predictor = Predictor.from_checkpoint(checkpoint, device="cpu")
+    with open_recording(sequence) as rec:
+        runner = build_runner(cfg, rec.camera, tmp_path / "fail", live=False, predictor=predictor)
+        encode, calls = runner.recon.encode, []
+
+        def failing(vox):
+            calls.append(1)
+            if len(calls) == 5:
+                raise RuntimeError("encoder broke on window 5")
+            return encode(vox)
+
+        runner.recon.encode = failing
+        with pytest.raises(RuntimeError, match="window 5"):
+            runner.run(rec.chunks(), rec.time_range()[1] + 1)
+    assert len(outputs.read_trajectory(tmp_path / "fail" / "trajectory.tum")) == 4  # the windows before it
 
 
 def test_numpy_blas_runs_on_one_thread_during_a_run_only(sequence, checkpoint, tmp_path):
