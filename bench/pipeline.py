@@ -21,6 +21,7 @@ from typing import Iterator
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from event3r_stream.commands._pipeline import build_runner, load_model
 from event3r_stream.config import load_config
@@ -61,6 +62,17 @@ def model_cost_ms(predictor, rec, repeats: int = 30) -> float:
     return float(np.median(times))
 
 
+def plain_loop_ms(cfg: dict, predictor, rec, out: Path) -> float:
+    """Wall ms per window of the same reconstruction as a plain loop on one thread (voxelize,
+    then ``step`` encodes, pairs and maps): the reference for the runner's encoder thread."""
+    plain = build_runner(cfg, rec.camera, out, live=False, predictor=predictor, origin_us=0)
+    windows = list(plain.windower.windows(rec.chunks(), rec.time_range()[1] + 1))
+    t0 = time.perf_counter()
+    for w in windows:
+        plain.recon.step(plain.voxelizer(w.events, w.t0_us, w.dt_us), w.t_ref_s, w.index)
+    return (time.perf_counter() - t0) / len(windows) * 1e3
+
+
 def looped(rec, minutes: float) -> Iterator[Events]:
     """The recording again and again, each pass shifted to start where the last one ended."""
     t_first, t_last = rec.time_range()
@@ -86,25 +98,34 @@ def main() -> None:
     seq = demo_sequence(args.out)
     with open_recording(seq) as rec:
         ref = model_cost_ms(predictor, rec)
+        with threadpool_limits(limits=1, user_api="blas"):  # as in a run
+            plain = plain_loop_ms(cfg, predictor, rec, args.out / "plain")
         runner = build_runner(cfg, rec.camera, args.out / "run", live=False, predictor=predictor, origin_us=0)
         s = runner.run(rec.chunks(), rec.time_range()[1] + 1)
+        wall = s["wall_s"] / s["windows"] * 1e3
         print(f"offline run, {s['windows']} windows of 50 ms, tiny, {threads} torch thread(s):")
-        print(f"  realtime factor {s['realtime_factor']:.2f} (floor 1.0)")
-        print(f"  compute per window p50 {s['compute_ms_p50']:.1f} ms, p95 {s['compute_ms_p95']:.1f} ms; "
+        print(f"  realtime factor {s['realtime_factor']:.2f} (floor 1.0): {wall:.1f} ms of wall time per window")
+        print(f"  the same windows as a plain loop on one thread (same run) {plain:.1f} ms per window: "
+              f"runner/plain = {wall / plain:.2f}x")
+        print(f"  compute per window (encoder + main thread, overlapping across windows) p50 "
+              f"{s['compute_ms_p50']:.1f} ms, p95 {s['compute_ms_p95']:.1f} ms; "
               f"end-to-end latency p50 {s['latency_ms_p50']:.1f} ms, p95 {s['latency_ms_p95']:.1f} ms")
         print(f"  bare model per window (same run) {ref:.1f} ms: pipeline/model = {s['compute_ms_p50'] / ref:.2f}x")
 
         samples: list[tuple[float, float, int, int]] = []
         no_flush = {**cfg, "run": {**cfg["run"], "flush_s": 1e9}}  # outputs once, at the end
         runner = build_runner(no_flush, rec.camera, args.out / "long", live=False, predictor=predictor, origin_us=0)
-        next_minute = [1.0]
+        next_minute, last_wall = [1.0], [time.perf_counter()]
 
         def progress(windows: int, stream_s: float) -> None:
             if stream_s >= next_minute[0] * 60:
+                now = time.perf_counter()
                 samples.append((stream_s / 60, rss_mb(), len(runner.recon.fmap or []), len(runner.recon.keyframes)))
                 print(f"  minute {samples[-1][0]:5.1f}: RSS {samples[-1][1]:7.1f} MB, map {samples[-1][2]} cells, "
-                      f"{samples[-1][3]} keyframes", flush=True)
+                      f"{samples[-1][3]} keyframes, realtime factor of the minute {60 / (now - last_wall[0]):.2f}",
+                      flush=True)
                 next_minute[0] += 1.0
+                last_wall[0] = now
 
         runner.progress = progress
         print(f"long stream: the {rec.time_range()[1] / 1e6:.1f} s demo sequence looped for {args.minutes:g} minutes")
