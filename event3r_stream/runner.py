@@ -94,7 +94,7 @@ class RunSettings:
     live: bool = False
     queue_size: int = 4
     flush_s: float = 5.0
-    delta_every: int = 1  # publish map deltas every this many windows
+    delta_every: int = 4  # publish map deltas every this many windows (and at the end)
 
 
 class Runner:
@@ -196,6 +196,7 @@ class Runner:
             self.stop.set()
             summary = self.flush()
             if self.publisher is not None:
+                self._publish_delta()  # the map's last changes (deltas go out every delta_every windows)
                 self.publisher.close("interrupted" if self.interrupted else "finished")
             if self.viewer is not None:
                 self.viewer.close()

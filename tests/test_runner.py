@@ -211,6 +211,14 @@ def test_late_subscriber_gets_the_whole_map_and_trajectory_over_zenoh(sequence, 
         assert result["rc"] == 0
         assert wait_until(lambda: len(listener.trajectory()) == 15, timeout=10)
         np.testing.assert_allclose(listener.trajectory(), outputs.read_trajectory(out / "trajectory.tum"), atol=1e-6)
+        # deltas go out every [run] delta_every windows and once more at the end: the listener's
+        # map is the one written, to the last window (15 windows: not a multiple of 4)
+        pts, conf = outputs.read_map(out / "map.ply")
+        assert wait_until(lambda: listener.wait_idle() and len(listener.map().points) == len(pts), timeout=10)
+        got = listener.map()
+        order, expected = np.lexsort(got.points.T), np.lexsort(pts.T)
+        np.testing.assert_array_equal(got.points[order], pts[expected])
+        np.testing.assert_array_equal(got.conf[order], conf[expected])
         listener.close()
     finally:
         session.close()

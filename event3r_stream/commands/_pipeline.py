@@ -101,7 +101,7 @@ def build_runner(
     recon = Reconstruction(predictor, vox.grid_camera.K, (mc.width, mc.height), TrackingConfig.from_dict(cfg))
     run = cfg.get("run", {})
     settings = RunSettings(live=live, queue_size=int(run.get("queue_size", 4)),
-                           flush_s=float(run.get("flush_s", 5.0)), delta_every=int(run.get("delta_every", 1)))
+                           flush_s=float(run.get("flush_s", 5.0)), delta_every=int(run.get("delta_every", 4)))
     viewer = None
     if viewer_path is not None:
         from ..io.viewer import RerunRecording
