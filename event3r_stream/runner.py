@@ -46,6 +46,9 @@ from .voxel import Voxelizer
 from .windowing import EventWindow, Windower
 
 
+STATUS_WINDOWS = 1000  # the heartbeat's latency percentiles are over this many latest windows
+
+
 class WindowQueue:
     """A bounded hand-over of windows between the source thread and the consumer."""
 
@@ -217,13 +220,13 @@ class Runner:
         self.latency_ms.append((now - queued_at) * 1e3)
         self.compute_ms.append((now - t0 + encode_s) * 1e3)
         if self.publisher is not None:
-            self._publish(pose, now - t0 + encode_s)
+            self._publish(pose)
         if self.viewer is not None:
             self._view(pose)
         if self.progress is not None:
             self.progress(len(self.rows), self.stream_s)
 
-    def _publish(self, pose: WindowPose, compute_s: float) -> None:
+    def _publish(self, pose: WindowPose) -> None:
         pub = self.publisher
         pub.pose(pose.t_s, pose.T_wc, pose.keyframe, pose.quality)
         if pose.status == KEYFRAME or pose.moved:
@@ -234,7 +237,7 @@ class Runner:
                 pub.keyframe(kf, t_s, S.T_wc, self.recon.K, depth, conf)
         if len(self.rows) % self.settings.delta_every == 0:
             self._publish_delta()
-        pub.status(self.counts(compute_s))
+        pub.status(self.counts(recent=STATUS_WINDOWS))
 
     def _view(self, pose: WindowPose) -> None:
         self.viewer.pose(pose.t_s, pose.T_wc)
@@ -263,11 +266,13 @@ class Runner:
 
     # --- outputs ---------------------------------------------------------------------------
 
-    def counts(self, compute_s: float | None = None) -> dict[str, Any]:
-        """What the status heartbeat and the summary report."""
+    def counts(self, recent: int | None = None) -> dict[str, Any]:
+        """What the status heartbeat and the summary report; the latency and compute percentiles
+        over the last ``recent`` windows (the heartbeat's, so that its cost does not grow with
+        the run) or all of them."""
         wall = time.perf_counter() - self._wall0
-        lat = np.array(self.latency_ms) if self.latency_ms else np.zeros(1)
-        comp = np.array(self.compute_ms) if self.compute_ms else np.zeros(1)
+        lat = np.array(self.latency_ms[-recent:] if recent else self.latency_ms) if self.latency_ms else np.zeros(1)
+        comp = np.array(self.compute_ms[-recent:] if recent else self.compute_ms) if self.compute_ms else np.zeros(1)
         return {
             "events": int(self.events),
             "windows": len(self.rows),
