@@ -27,6 +27,7 @@ from event3r_stream.commands._pipeline import build_runner, load_model
 from event3r_stream.config import load_config
 from event3r_stream.events import Events
 from event3r_stream.io import open_recording
+from event3r_stream.io.files import atomic_path
 from event3r_stream.sim.catalogue import lookup
 from event3r_stream.sim.sequence import simulate_file
 from event3r_stream.voxel import Voxelizer
@@ -112,7 +113,7 @@ def main() -> None:
               f"end-to-end latency p50 {s['latency_ms_p50']:.1f} ms, p95 {s['latency_ms_p95']:.1f} ms")
         print(f"  bare model per window (same run) {ref:.1f} ms: pipeline/model = {s['compute_ms_p50'] / ref:.2f}x")
 
-        samples: list[tuple[float, float, int, int]] = []
+        samples: list[tuple[float, float, int, int, float]] = []  # minute, RSS, cells, keyframes, RTF
         no_flush = {**cfg, "run": {**cfg["run"], "flush_s": 1e9}}  # outputs once, at the end
         runner = build_runner(no_flush, rec.camera, args.out / "long", live=False, predictor=predictor, origin_us=0)
         next_minute, last_wall = [1.0], [time.perf_counter()]
@@ -120,10 +121,10 @@ def main() -> None:
         def progress(windows: int, stream_s: float) -> None:
             if stream_s >= next_minute[0] * 60:
                 now = time.perf_counter()
-                samples.append((stream_s / 60, rss_mb(), len(runner.recon.fmap or []), len(runner.recon.keyframes)))
+                samples.append((stream_s / 60, rss_mb(), len(runner.recon.fmap or []), len(runner.recon.keyframes),
+                                60 / (now - last_wall[0])))
                 print(f"  minute {samples[-1][0]:5.1f}: RSS {samples[-1][1]:7.1f} MB, map {samples[-1][2]} cells, "
-                      f"{samples[-1][3]} keyframes, realtime factor of the minute {60 / (now - last_wall[0]):.2f}",
-                      flush=True)
+                      f"{samples[-1][3]} keyframes, realtime factor of the minute {samples[-1][4]:.2f}", flush=True)
                 next_minute[0] += 1.0
                 last_wall[0] = now
 
@@ -134,6 +135,37 @@ def main() -> None:
         first, last = samples[0][1], samples[-1][1]
         print(f"  RSS after minute {samples[0][0]:.0f}: {first:.1f} MB, after minute {samples[-1][0]:.0f}: "
               f"{last:.1f} MB: ratio {last / first:.3f} (flat = 1.0); realtime factor {s['realtime_factor']:.2f}")
+        figure = args.out / "pipeline_long_stream.png"
+        long_stream_figure(figure, samples)
+        print(f"  picture: {figure}")
+
+
+def long_stream_figure(path: Path, samples: list[tuple[float, float, int, int, float]]) -> None:
+    """RSS and map size, and the realtime factor, minute by minute over the long stream."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    minute, rss, cells, _, rtf = (np.array(c, dtype=float) for c in zip(*samples))
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    top.plot(minute, rss, "o-", label="RSS (MB)")
+    top.set_ylim(0, 1.2 * rss.max())
+    top.set_ylabel("RSS (MB)")
+    right = top.twinx()
+    right.plot(minute, cells / 1e3, "s--", color="tab:orange", label="map (k cells)")
+    right.set_ylim(0, 1.2 * max(cells.max() / 1e3, 1e-3))
+    right.set_ylabel("map (k cells)")
+    top.legend(handles=top.lines + right.lines, loc="lower right", fontsize=8)
+    bottom.plot(minute, rtf, "o-", color="tab:green")
+    bottom.axhline(1.0, color="grey", lw=0.8, ls=":")
+    bottom.set_ylim(0, 1.2 * rtf.max())
+    bottom.set_ylabel("realtime factor")
+    bottom.set_xlabel("input minute")
+    fig.suptitle("bench/pipeline.py: the demo sequence looped", fontsize=10)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+    plt.close(fig)
 
 
 if __name__ == "__main__":
