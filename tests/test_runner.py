@@ -224,6 +224,29 @@ def test_late_subscriber_gets_the_whole_map_and_trajectory_over_zenoh(sequence, 
         session.close()
 
 
+def test_live_reconstructs_events_published_over_zenoh_end_to_end(sequence, checkpoint, tmp_path):
+    ep = free_endpoint()
+    out = tmp_path / "live"
+    argv = ["live", "--run", "lv", "--calibration", str(sequence), "--out", str(out), "--checkpoint", str(checkpoint),
+            "--zenoh-listen", ep, "--wait", "60"]
+    result = {}
+    worker = threading.Thread(target=lambda: result.setdefault("rc", main(argv)))
+    worker.start()
+    assert wait_until(lambda: port_open(ep), timeout=60)
+    assert main(["publish-events", str(sequence), "--run", "lv", "--zenoh-connect", ep, "--speed", "1",
+                 "--wait-subscriber", "30"]) == 0
+    worker.join(timeout=120)
+    assert result["rc"] == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["live"] and not summary["interrupted"]
+    # every window of the 0.8 s stream is reconstructed, dropped (counted) or skipped as partial
+    assert summary["windows"] + summary["dropped_windows"] + summary["skipped_windows"] == 16
+    assert summary["windows"] >= 5  # at least what the full window queue (4) held when the stream ended, and more
+    rows = outputs.read_trajectory(out / "trajectory.tum")
+    assert len(rows) == summary["windows"]
+    np.testing.assert_allclose(np.linalg.norm(rows[:, 4:], axis=1), 1.0, atol=1e-6)
+
+
 def test_viewer_recording_is_written_when_asked(sequence, checkpoint, tmp_path):
     pytest.importorskip("rerun", reason="the viewer extra (rerun-sdk) is not installed")
     rrd = tmp_path / "run.rrd"
