@@ -8,6 +8,7 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import Any, Iterable
 
+import numpy as np
 from tqdm import tqdm
 
 from ..camera import Camera
@@ -75,6 +76,30 @@ def load_model(cfg: dict[str, Any]):
     return Predictor.from_checkpoint(path, device=model.get("device", "auto"))
 
 
+def build_reconstruction(cfg: dict[str, Any], camera: Camera, predictor, rectify_map=None
+                         ) -> tuple[Voxelizer, Reconstruction]:
+    """The voxelizer at the model's grid for ``camera`` and the reconstruction loop on that grid."""
+    mc = predictor.config
+    vox = Voxelizer(camera, bins=mc.bins, size=(mc.width, mc.height), rectify_map=rectify_map)
+    return vox, Reconstruction(predictor, vox.grid_camera.K, (mc.width, mc.height), TrackingConfig.from_dict(cfg))
+
+
+def warm_up(cfg: dict[str, Any], predictor, windows: int = 3) -> None:
+    """Pay the one-time costs (loading the compiled voxelizer and fusion kernels, the first forward
+    passes, the first pose-graph update; about half a second here) on a few synthetic windows of
+    a throwaway reconstruction, so that a live stream's first windows do not queue up behind
+    them and get dropped."""
+    mc = predictor.config
+    vox, recon = build_reconstruction(cfg, Camera.default_for(mc.width, mc.height), predictor)
+    rng = np.random.default_rng(0)
+    dt, n = 50_000, 4000
+    for k in range(windows):
+        t = np.sort(rng.integers(k * dt, (k + 1) * dt, n))
+        events = Events.from_arrays(rng.integers(0, mc.width, n), rng.integers(0, mc.height, n), t,
+                                    rng.choice([-1, 1], n), mc.width, mc.height)
+        recon.step(vox(events, k * dt, dt), (k + 0.5) * dt * 1e-6, k)
+
+
 def build_runner(
     cfg: dict[str, Any],
     camera: Camera,
@@ -92,13 +117,11 @@ def build_runner(
 
     Windows start at ``origin_us + k * stride`` (default: the first event's time)."""
     predictor = predictor if predictor is not None else load_model(cfg)
-    mc = predictor.config
-    vox = Voxelizer(camera, bins=mc.bins, size=(mc.width, mc.height), rectify_map=rectify_map)
+    vox, recon = build_reconstruction(cfg, camera, predictor, rectify_map)
     w = cfg.get("window", {})
     windower = Windower(dt_us=int(round(w.get("dt_ms", 50.0) * 1000)),
                         stride_us=int(round(w.get("stride_ms", w.get("dt_ms", 50.0)) * 1000)),
                         min_events=int(w.get("min_events", 1)), origin_us=origin_us)
-    recon = Reconstruction(predictor, vox.grid_camera.K, (mc.width, mc.height), TrackingConfig.from_dict(cfg))
     run = cfg.get("run", {})
     settings = RunSettings(live=live, queue_size=int(run.get("queue_size", 4)),
                            flush_s=float(run.get("flush_s", 5.0)), delta_every=int(run.get("delta_every", 4)))
@@ -106,7 +129,7 @@ def build_runner(
     if viewer_path is not None:
         from ..io.viewer import RerunRecording
 
-        viewer = RerunRecording(viewer_path, vox.grid_camera.K, (mc.width, mc.height))
+        viewer = RerunRecording(viewer_path, vox.grid_camera.K, recon.size)
     return Runner(recon, vox, windower, out_dir, settings, publisher=publisher, progress=progress, viewer=viewer)
 
 

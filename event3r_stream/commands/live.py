@@ -10,7 +10,7 @@ from ..camera import Camera
 from ..errors import InputError
 from ..io import open_recording
 from ..io.transport import EventSubscriber, open_session, session_config
-from ._pipeline import add_pipeline_arguments, execute, pipeline_config
+from ._pipeline import add_pipeline_arguments, execute, load_model, pipeline_config, warm_up
 
 HELP = "reconstruct live events from zenoh (event3r/<run>/events, or --events-key)"
 
@@ -27,6 +27,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     args.zenoh = True  # the input comes over zenoh; results go out on the same session
     cfg = pipeline_config(args)
+    predictor = load_model(cfg)  # before the events come: loading it after would start the run behind them
+    warm_up(cfg, predictor)
     session = open_session(session_config(args))
     try:
         sub = EventSubscriber(session, args.run, key=args.events_key)
@@ -37,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
             yield first
             yield from sub
 
-        execute(args, cfg, camera, chunks(), live=True, session=session)
+        execute(args, cfg, camera, chunks(), live=True, session=session, predictor=predictor)
         stats = sub.stats()
         print(f"event packets: {stats['received']} received, {stats['malformed']} malformed (skipped), "
               f"{stats['lost']} lost")
