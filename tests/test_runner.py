@@ -247,6 +247,25 @@ def test_live_reconstructs_events_published_over_zenoh_end_to_end(sequence, chec
     np.testing.assert_allclose(np.linalg.norm(rows[:, 4:], axis=1), 1.0, atol=1e-6)
 
 
+def test_warm_up_loads_the_compiled_kernels_and_steps_the_loop(checkpoint):
+    # a fresh process: in this one earlier tests have long loaded the kernels
+    code = (
+        "import sys\n"
+        "from event3r_stream.commands._pipeline import warm_up\n"
+        "from event3r_stream.config import load_config\n"
+        "from event3r_stream.mapping import fusion\n"
+        "from event3r_stream.model import Predictor\n"
+        "from event3r_stream import voxel\n"
+        "kernels = lambda: (len(voxel._splat.signatures), len(fusion._find_or_reserve.signatures))\n"
+        "before = kernels()\n"
+        "counts = warm_up(load_config('pipeline', 'default'), Predictor.from_checkpoint(sys.argv[1], device='cpu'))\n"
+        "print(before, kernels(), sum(counts[k] for k in ('keyframe', 'tracked', 'predicted', 'reset')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code, str(checkpoint)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["(0,", "0)", "(1,", "1)", "3"]  # neither kernel before, both after; 3 windows
+
+
 def test_viewer_recording_is_written_when_asked(sequence, checkpoint, tmp_path):
     pytest.importorskip("rerun", reason="the viewer extra (rerun-sdk) is not installed")
     rrd = tmp_path / "run.rrd"

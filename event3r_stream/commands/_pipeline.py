@@ -84,11 +84,11 @@ def build_reconstruction(cfg: dict[str, Any], camera: Camera, predictor, rectify
     return vox, Reconstruction(predictor, vox.grid_camera.K, (mc.width, mc.height), TrackingConfig.from_dict(cfg))
 
 
-def warm_up(cfg: dict[str, Any], predictor, windows: int = 3) -> None:
+def warm_up(cfg: dict[str, Any], predictor, windows: int = 3) -> dict[str, int]:
     """Pay the one-time costs (loading the compiled voxelizer and fusion kernels, the first forward
     passes, the first pose-graph update; about half a second here) on a few synthetic windows of
     a throwaway reconstruction, so that a live stream's first windows do not queue up behind
-    them and get dropped."""
+    them and get dropped. Returns that reconstruction's counts."""
     mc = predictor.config
     vox, recon = build_reconstruction(cfg, Camera.default_for(mc.width, mc.height), predictor)
     rng = np.random.default_rng(0)
@@ -98,6 +98,7 @@ def warm_up(cfg: dict[str, Any], predictor, windows: int = 3) -> None:
         events = Events.from_arrays(rng.integers(0, mc.width, n), rng.integers(0, mc.height, n), t,
                                     rng.choice([-1, 1], n), mc.width, mc.height)
         recon.step(vox(events, k * dt, dt), (k + 0.5) * dt * 1e-6, k)
+    return recon.counts
 
 
 def build_runner(
