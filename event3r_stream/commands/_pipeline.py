@@ -88,7 +88,8 @@ def warm_up(cfg: dict[str, Any], predictor, windows: int = 3) -> dict[str, int]:
     """Pay the one-time costs (loading the compiled voxelizer and fusion kernels, the first forward
     passes, the first pose-graph update; about half a second here) on a few synthetic windows of
     a throwaway reconstruction, so that a live stream's first windows do not queue up behind
-    them and get dropped. Returns that reconstruction's counts."""
+    them and get dropped (``live``), nor count in a run's realtime factor (``run``, ``demo``).
+    Returns that reconstruction's counts."""
     mc = predictor.config
     vox, recon = build_reconstruction(cfg, Camera.default_for(mc.width, mc.height), predictor)
     rng = np.random.default_rng(0)
@@ -186,9 +187,11 @@ def run_recording(args: argparse.Namespace, cfg: dict[str, Any], rec: Recording,
     stride_us = int(round(cfg["window"].get("stride_ms", 50.0) * 1000))
     t0 = (t_first // stride_us) * stride_us if start_s is None else int(round(start_s * 1e6))
     t1 = t_last + 1 if end_s is None else int(round(end_s * 1e6))
+    predictor = load_model(cfg)
+    warm_up(cfg, predictor)  # one-time costs before the run's clock starts, as for live
     return execute(args, cfg, camera, replay(rec, t0, t1, speed=speed), live=False,
                    total_s=max(t1 - max(t0, t_first), 0) * 1e-6, rectify_map=getattr(rec, "rectify_map", None),
-                   origin_us=t0, t_end_us=t1)
+                   predictor=predictor, origin_us=t0, t_end_us=t1)
 
 
 def print_summary(counts: dict[str, Any], runner: Runner, out: Path) -> None:
