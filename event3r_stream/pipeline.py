@@ -158,10 +158,7 @@ class Reconstruction:
             n, moved = self._add_keyframe(vox, enc, t_s, index, S_wc, {kf: rel}, ba)
             self.counts[KEYFRAME] += 1
             return WindowPose(index, t_s, self.graph.pose(n).T_wc, n, rel.quality, KEYFRAME, moved)
-        n = self.config.fit_stride  # the scale on the fit grid, as in the pose fit
-        s = geometry.scale_between(ab.pts1[::n, ::n], stored[::n, ::n],
-                                   (ab.conf1[::n, ::n] >= self.config.min_conf).astype(float))
-        self.fmap.update_keyframe(kf, s * ab.pts1, ab.conf1)
+        self.fmap.update_keyframe(kf, rel.scale_a * ab.pts1, ab.conf1)  # onto the stored pointmap's scale
         self.counts[TRACKED] += 1
         return WindowPose(index, t_s, S_wc.T_wc, kf, rel.quality, TRACKED)
 

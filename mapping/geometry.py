@@ -199,7 +199,9 @@ class RelativePose:
     depth) and ``scale_disagreement`` (|log ratio|) compare the estimates from the two inference
     orders; ``valid_fraction`` is the share of confident pixels used; ``residual`` the weighted rms
     fit residual relative to the scene depth; ``quality`` in [0, 1] summarizes them (1 = perfect).
-    ``depth_b`` is the median depth of b's points in b's frame (the translation unit).
+    ``depth_b`` is the median depth of b's points in b's frame (the translation unit);
+    ``scale_a`` the factor that took the pair's own pointmap of a onto the stored one
+    (``keyframe_relative``; 1 when the measurement is in the pair's own scale).
     """
 
     S: Sim3
@@ -211,6 +213,7 @@ class RelativePose:
     residual: float
     quality: float
     depth_b: float
+    scale_a: float = 1.0
 
     def rescaled(self, scale_a: float, scale_b: float) -> "RelativePose":
         """The same measurement between pointmaps ``scale_a * a`` and ``scale_b * b``."""
@@ -218,7 +221,8 @@ class RelativePose:
         sig = self.sigmas.copy()
         sig[3:6] *= scale_b
         return RelativePose(S, sig, self.rot_disagreement, self.trans_disagreement, self.scale_disagreement,
-                            self.valid_fraction, self.residual, self.quality, self.depth_b * scale_b)
+                            self.valid_fraction, self.residual, self.quality, self.depth_b * scale_b,
+                            self.scale_a * scale_a)
 
 
 @dataclass(frozen=True)

@@ -165,6 +165,8 @@ def test_keyframe_relative_measures_between_stored_pointmaps() -> None:
     # on the stored points of b it acts like the truth (within 3 cm at a scale of twice the world)
     rel_b = rel.S.apply(stored_b.reshape(-1, 3))
     np.testing.assert_allclose(rel_b, (true.apply(stored_b.reshape(-1, 3))), atol=0.03)
+    # the factor that took the pair's pointmap of a (predicted at 1.3x the world) onto the stored one
+    assert rel.scale_a == pytest.approx(2.0 / 1.3, rel=0.01)
 
 
 def test_tum_rows_roundtrip_and_order() -> None:
