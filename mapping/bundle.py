@@ -1,0 +1,93 @@
+"""Keyframe bundle adjustment in gtsam: poses and landmarks from pixel observations.
+
+One Levenberg-Marquardt solve over a sliding set of keyframes (``Pose3``, camera-to-world) and
+the landmarks they see (``Point3``), each observation a ``GenericProjectionFactorCal3_S2`` under
+a Huber kernel (a track that slid off its corner is down-weighted, not followed). Keyframes
+named ``fixed`` (those outside the window that see the same landmarks, and enough of the oldest
+ones to pin the monocular gauge: 6 degrees of freedom and the scale) get tight priors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+
+@dataclass(frozen=True)
+class BundleConfig:
+    """Settings of :func:`bundle_adjust`."""
+
+    pixel_sigma: float = 1.0  # observation noise (pixels)
+    huber_k: float = 1.345  # Huber width, in sigmas
+    iterations: int = 8
+    fixed_sigma: float = 1e-6  # prior sigma of the fixed keyframes (rad / world units)
+
+
+@dataclass(frozen=True)
+class Observations:
+    """Pixel observations: keyframe ``kf[i]`` sees landmark ``lm[i]`` at ``uv[i]`` (undistorted pixels)."""
+
+    kf: np.ndarray
+    lm: np.ndarray
+    uv: np.ndarray
+
+
+def _X(kf: int) -> int:
+    return gtsam.symbol("x", kf)
+
+
+def _L(lm: int) -> int:
+    return gtsam.symbol("l", lm)
+
+
+def reprojection_errors(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], obs: Observations,
+                        K: np.ndarray) -> np.ndarray:
+    """Pixel distance of every observation from its landmark's projection (inf behind the camera)."""
+    err = np.empty(len(obs.kf))
+    for kf in np.unique(obs.kf):
+        sel = np.flatnonzero(obs.kf == kf)
+        T = T_wc[int(kf)]
+        X = np.stack([points[int(j)] for j in obs.lm[sel]])
+        Xc = (X - T[:3, 3]) @ T[:3, :3]
+        z = Xc[:, 2]
+        uv = (Xc[:, :2] / np.where(z > 1e-9, z, 1e-9)[:, None]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        e = np.linalg.norm(uv - obs.uv[sel], axis=1)
+        err[sel] = np.where(z > 1e-9, e, np.inf)
+    return err
+
+
+def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], obs: Observations,
+                  K: np.ndarray, fixed: set[int], config: BundleConfig = BundleConfig()
+                  ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """Refine the keyframe poses ``T_wc`` (4x4) and landmark ``points`` (3,) from ``obs``.
+
+    Returns the refined poses (fixed ones unchanged) and points. Every observed keyframe and
+    landmark must be in ``T_wc`` / ``points``; ``fixed`` must hold at least two keyframes seeing
+    common landmarks, or the monocular problem keeps a scale freedom.
+    """
+    cal = gtsam.Cal3_S2(float(K[0, 0]), float(K[1, 1]), float(K[0, 1]), float(K[0, 2]), float(K[1, 2]))
+    pix = gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma)
+    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(config.huber_k), pix)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    prior = gtsam.noiseModel.Isotropic.Sigma(6, config.fixed_sigma)
+    for kf, T in T_wc.items():
+        pose = gtsam.Pose3(np.asarray(T, dtype=np.float64))
+        values.insert(_X(kf), pose)
+        if kf in fixed:
+            graph.add(gtsam.PriorFactorPose3(_X(kf), pose, prior))
+    for j, X in points.items():
+        values.insert(_L(j), np.asarray(X, dtype=np.float64))
+    for kf, lm, uv in zip(obs.kf.tolist(), obs.lm.tolist(), obs.uv.astype(np.float64)):
+        graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, noise, _X(kf), _L(lm), cal))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(config.iterations)
+    try:
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    except RuntimeError:  # an indeterminate system (too few observations): keep the input
+        return dict(T_wc), dict(points)
+    poses = {kf: (T_wc[kf] if kf in fixed else result.atPose3(_X(kf)).matrix()) for kf in T_wc}
+    pts = {j: result.atPoint3(_L(j)) for j in points}
+    return poses, pts

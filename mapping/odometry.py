@@ -1,0 +1,440 @@
+"""Monocular odometry over keyframes from feature tracks: the geometric front end's core.
+
+Input per window: the live tracks (ids and undistorted pixel positions, ``mapping.tracks``) at
+the window's centre time. Output: the window's camera-to-world pose, what it was based on, and
+whether the window became a keyframe. No trained weight is involved.
+
+* **Initialisation.** Against a reference frame, the rotation that best maps its bearings onto
+  the current ones is fitted first. While the tracks' parallax left after that rotation stays
+  under ``init_parallax_px`` the motion is (close to) a pure rotation: the window gets the
+  rotation and no translation (``ROTATION``); the reference moves on when too few of its tracks
+  remain. Once there is parallax, a 5-point RANSAC essential matrix gives the relative pose and
+  the inliers are triangulated; the map's scale is set so that the reference's median landmark
+  depth is ``depth_scale``.
+* **Tracking.** PnP-RANSAC of the tracked landmarks from the constant-velocity prediction, then
+  Levenberg-Marquardt on the inliers; outlier tracks are reported for the tracker to drop.
+* **Keyframes** by parallax since the last keyframe (rotation-compensated) and by the share of
+  its landmarks still tracked. A keyframe triangulates the tracks seen by an earlier keyframe of
+  the window at enough angle, then runs a local bundle adjustment (``mapping.bundle``) over the
+  last ``window`` keyframes.
+* **Failures are counted, never raised**: a window with too few tracks keeps the last pose
+  (``HELD``: pauses with no events, textureless views); PnP that fails re-initialises from the
+  last pose with the old scale (``LOST``).
+
+Poses are ``T_wc`` 4x4 in the odometry's world: the first reference frame's camera is the
+origin (or ``origin`` if given), in the units fixed at initialisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .bundle import BundleConfig, Observations, bundle_adjust, reprojection_errors
+from .sim3 import so3_log
+
+# What a window's geometric pose is based on.
+INIT, ROTATION, TRACKED, KEYFRAME, HELD, LOST = "init", "rotation", "tracked", "keyframe", "held", "lost"
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    """Settings of :class:`Odometry` (``[frontend]`` of the pipeline config)."""
+
+    min_tracks: int = 15  # fewer live tracks: the window keeps the last pose (HELD)
+    init_parallax_px: float = 8.0  # median flow (or 3x the parallax left by the rotation) to try initialising
+    init_min_inliers: int = 40
+    depth_scale: float = 1.0  # the reference's median landmark depth at initialisation (world units)
+    ransac_px: float = 1.0  # essential-matrix RANSAC threshold (pixels)
+    pnp_px: float = 2.0  # PnP RANSAC threshold (pixels)
+    min_pnp_inliers: int = 12
+    keyframe_parallax_px: float = 8.0  # rotation-compensated median parallax since the last keyframe
+    keyframe_tracked: float = 0.6  # new keyframe when fewer of its landmarks are still tracked
+    max_keyframe_gap_s: float = 1.0
+    min_angle_deg: float = 1.0  # triangulation angle of a new landmark
+    max_reprojection_px: float = 3.0  # landmark observations worse than this after BA are removed
+    window: int = 6  # keyframes in the local bundle adjustment
+    bundle: BundleConfig = field(default_factory=BundleConfig)
+
+
+@dataclass(frozen=True)
+class OdometryResult:
+    """One window's outcome."""
+
+    T_wc: np.ndarray
+    status: str  # INIT, ROTATION, TRACKED, KEYFRAME, HELD or LOST
+    keyframe: int  # the keyframe it was measured against (or became); -1 before the first
+    inliers: int  # tracks that support the pose
+    outliers: np.ndarray  # track ids found wrong (for the tracker to drop)
+    new_keyframe: int | None = None
+    moved: tuple[int, ...] = ()  # keyframes whose pose the bundle adjustment changed
+
+
+@dataclass
+class OdoKeyframe:
+    """A keyframe of the odometry: its pose and the tracks it saw."""
+
+    id: int
+    t_s: float
+    T_wc: np.ndarray
+    ids: np.ndarray  # track ids seen (int64)
+    uv: np.ndarray  # their undistorted pixels (N, 2)
+    landmarks_seen: int = 0  # tracked landmarks when it was made
+
+
+def _bearings(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    xy = (np.asarray(uv, np.float64) - [K[0, 2], K[1, 2]]) / [K[0, 0], K[1, 1]]
+    f = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+    return f / np.linalg.norm(f, axis=1, keepdims=True)
+
+
+def _project(Xc: np.ndarray, K: np.ndarray) -> np.ndarray:
+    z = np.where(Xc[:, 2] > 1e-9, Xc[:, 2], 1e-9)
+    return Xc[:, :2] / z[:, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+
+
+def rotation_between(f_a: np.ndarray, f_b: np.ndarray, iterations: int = 3, threshold: float = 0.005
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """``R_ba`` with ``f_b ~ R_ba f_a`` for unit bearings (Kabsch, re-fitted on the inliers).
+
+    Returns the rotation and the inlier mask (angle residual under ``threshold`` radians)."""
+    keep = np.ones(len(f_a), bool)
+    R = np.eye(3)
+    for _ in range(iterations):
+        if keep.sum() < 3:
+            break
+        U, _, Vt = np.linalg.svd(f_b[keep].T @ f_a[keep])
+        R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+        res = np.linalg.norm(f_a @ R.T - f_b, axis=1)
+        keep = res < max(threshold, 3 * np.median(res))
+    res = np.linalg.norm(f_a @ R.T - f_b, axis=1)
+    return R, res < threshold
+
+
+def triangulate(T_wa: np.ndarray, T_wb: np.ndarray, f_a: np.ndarray, f_b: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """World points from bearings in two cameras (midpoint of the closest approach) and the angle
+    (radians) between the two rays at each point."""
+    ca, cb = T_wa[:3, 3], T_wb[:3, 3]
+    da, db = f_a @ T_wa[:3, :3].T, f_b @ T_wb[:3, :3].T
+    w0 = ca - cb
+    a, b, c = (da * da).sum(1), (da * db).sum(1), (db * db).sum(1)
+    d, e = da @ w0, db @ w0
+    den = np.where(np.abs(a * c - b * b) > 1e-12, a * c - b * b, 1e-12)
+    sa, sb = (b * e - c * d) / den, (a * e - b * d) / den
+    X = 0.5 * ((ca + sa[:, None] * da) + (cb + sb[:, None] * db))
+    cos = np.clip((da * db).sum(1) / np.sqrt(a * c), -1.0, 1.0)
+    return X, np.arccos(cos)
+
+
+def _in_camera(T_wc: np.ndarray, X: np.ndarray) -> np.ndarray:
+    return (X - T_wc[:3, 3]) @ T_wc[:3, :3]
+
+
+def _inverse(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+class Odometry:
+    """Keyframe-based monocular odometry (see the module docstring)."""
+
+    def __init__(self, K: np.ndarray, config: OdometryConfig = OdometryConfig(), origin: np.ndarray | None = None):
+        self.K = np.asarray(K, dtype=np.float64)
+        self.config = config
+        self.keyframes: dict[int, OdoKeyframe] = {}
+        self.landmarks: dict[int, np.ndarray] = {}  # track id -> world point
+        self.counts = {s: 0 for s in (INIT, ROTATION, TRACKED, KEYFRAME, HELD, LOST)}
+        self._T = np.eye(4) if origin is None else np.asarray(origin, dtype=np.float64)
+        self._prev_T = self._T.copy()
+        self._prev_t: float | None = None
+        self._t: float | None = None
+        self._ref: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None  # t, T_wc, ids, uv
+        self._scale_hint: float | None = None  # median landmark depth to re-initialise with
+        self._current = -1
+
+    @property
+    def initialized(self) -> bool:
+        return bool(self.landmarks) and self._ref is None
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self._T.copy()
+
+    # --- per window -----------------------------------------------------------------------
+
+    def step(self, t_s: float, ids: np.ndarray, uv: np.ndarray) -> OdometryResult:
+        """One window: its live track ``ids`` and undistorted pixels ``uv`` at time ``t_s``."""
+        ids = np.asarray(ids, dtype=np.int64)
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if len(ids) < self.config.min_tracks:
+            return self._held(t_s)
+        if self.initialized:
+            return self._track(t_s, ids, uv)
+        return self._initialise(t_s, ids, uv)
+
+    def _held(self, t_s: float) -> OdometryResult:
+        """Too few tracks: no measurement. No events usually means no motion, so the pose stays."""
+        self._advance(t_s, self._T)
+        self._prev_T = self._T.copy()  # and the velocity is forgotten
+        self.counts[HELD] += 1
+        return OdometryResult(self._T.copy(), HELD, self._current, 0, np.zeros(0, np.int64))
+
+    def _advance(self, t_s: float, T: np.ndarray) -> None:
+        self._prev_T, self._prev_t = self._T, self._t
+        self._T, self._t = np.asarray(T, dtype=np.float64), t_s
+
+    def predicted(self, t_s: float) -> np.ndarray:
+        """The constant-velocity prediction of the pose at ``t_s``."""
+        if self._prev_t is None or self._t is None or self._t <= self._prev_t:
+            return self._T.copy()
+        a = (t_s - self._t) / (self._t - self._prev_t)
+        D = _inverse(self._prev_T) @ self._T  # the last step, in the camera frame
+        w = so3_log(D[:3, :3]) * a
+        step = np.eye(4)
+        step[:3, :3] = cv2.Rodrigues(w)[0]
+        step[:3, 3] = D[:3, 3] * a
+        return self._T @ step
+
+    # --- initialisation -------------------------------------------------------------------
+
+    def _initialise(self, t_s: float, ids: np.ndarray, uv: np.ndarray) -> OdometryResult:
+        c = self.config
+        if self._ref is None:
+            self._ref = (t_s, self._T.copy(), ids, uv)
+            self._advance(t_s, self._T)
+            self.counts[INIT] += 1
+            return OdometryResult(self._T.copy(), INIT, self._current, len(ids), np.zeros(0, np.int64))
+        t_ref, T_ref, ids_ref, uv_ref = self._ref
+        common, ia, ib = np.intersect1d(ids_ref, ids, return_indices=True)
+        if len(common) < c.min_tracks:  # the reference is lost from view: start again from here
+            self._ref = (t_s, self._T.copy(), ids, uv)
+            return self._rotation_result(t_s, self._T, len(common), np.zeros(0, np.int64))
+        p0, p1 = uv_ref[ia], uv[ib]
+        f0, f1 = _bearings(p0, self.K), _bearings(p1, self.K)
+        R_10, rot_in = rotation_between(f0, f1)
+        parallax = np.linalg.norm(_project(f0 @ R_10.T, self.K) - p1, axis=1)
+        outliers = common[~rot_in & (parallax > 5 * max(np.median(parallax), 1.0))]
+        T_rot = T_ref.copy()
+        T_rot[:3, :3] = T_ref[:3, :3] @ R_10.T
+        raw = float(np.median(np.linalg.norm(p1 - p0, axis=1)))
+        if max(float(np.median(parallax)) * 3, raw) < c.init_parallax_px:
+            return self._rotation_result(t_s, T_rot, int(rot_in.sum()), outliers)
+        made = self._two_view(t_s, T_ref, common, p0, p1)
+        if made is None or made[1].sum() < 1.5 * rot_in.sum():  # the rotation explains as much: no baseline yet
+            return self._rotation_result(t_s, T_rot, int(rot_in.sum()), outliers)
+        T_cur, inl = made
+        self._advance(t_s, T_cur)
+        self._ref = None
+        kf0 = self._add_keyframe(t_ref, T_ref, ids_ref, uv_ref)
+        kf1 = self._add_keyframe(t_s, T_cur, ids, uv)
+        self.keyframes[kf1].landmarks_seen = len(self.landmarks)
+        moved = self._local_bundle(kf1)
+        self._T = self.keyframes[kf1].T_wc.copy()
+        self.counts[KEYFRAME] += 1
+        return OdometryResult(self._T.copy(), KEYFRAME, kf1, int(inl.sum()), common[~inl], new_keyframe=kf1,
+                              moved=tuple(k for k in moved if k != kf1) + (kf0,))
+
+    def _rotation_result(self, t_s: float, T: np.ndarray, inliers: int, outliers: np.ndarray) -> OdometryResult:
+        self._advance(t_s, T)
+        self.counts[ROTATION] += 1
+        return OdometryResult(self._T.copy(), ROTATION, self._current, inliers, outliers)
+
+    def _two_view(self, t_s: float, T_ref: np.ndarray, common: np.ndarray, p0: np.ndarray, p1: np.ndarray):
+        """Essential matrix, relative pose and triangulated landmarks; None if not well posed."""
+        c = self.config
+        E, mask = cv2.findEssentialMat(p0, p1, self.K, method=cv2.RANSAC, prob=0.999, threshold=c.ransac_px)
+        if E is None or E.shape != (3, 3):
+            return None
+        _, R, t, mask = cv2.recoverPose(E, p0, p1, self.K, mask=mask)
+        inl = mask.reshape(-1) > 0
+        if inl.sum() < c.init_min_inliers:
+            return None
+        T_10 = np.eye(4)
+        T_10[:3, :3], T_10[:3, 3] = R, t.reshape(3)
+        T_cur = T_ref @ _inverse(T_10)
+        X, ang = triangulate(T_ref, T_cur, _bearings(p0, self.K), _bearings(p1, self.K))
+        z0, z1 = _in_camera(T_ref, X)[:, 2], _in_camera(T_cur, X)[:, 2]
+        good = inl & (z0 > 0) & (z1 > 0) & (ang > np.radians(c.min_angle_deg) * 0.5)
+        if good.sum() < c.init_min_inliers // 2 or np.median(ang[inl]) < np.radians(c.min_angle_deg):
+            return None
+        scale = (self._scale_hint or c.depth_scale) / float(np.median(z0[good]))
+        # scale the new map about the reference camera
+        T_cur[:3, 3] = T_ref[:3, 3] + scale * (T_cur[:3, 3] - T_ref[:3, 3])
+        X = T_ref[:3, 3] + scale * (X - T_ref[:3, 3])
+        for j, x in zip(common[good], X[good]):
+            self.landmarks[int(j)] = x
+        return T_cur, inl
+
+    # --- tracking -------------------------------------------------------------------------
+
+    def _track(self, t_s: float, ids: np.ndarray, uv: np.ndarray) -> OdometryResult:
+        c = self.config
+        has = np.fromiter((int(j) in self.landmarks for j in ids), bool, len(ids))
+        if has.sum() < c.min_pnp_inliers:
+            return self._lost(t_s, ids, uv)
+        lm_ids = ids[has]
+        X = np.stack([self.landmarks[int(j)] for j in lm_ids])
+        T_guess = _inverse(self.predicted(t_s))  # T_cw
+        rvec, _ = cv2.Rodrigues(T_guess[:3, :3])
+        tvec = T_guess[:3, 3].copy()
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(X, uv[has], self.K, None, rvec, tvec.reshape(3, 1),
+                                                 useExtrinsicGuess=True, iterationsCount=100,
+                                                 reprojectionError=c.pnp_px, confidence=0.999,
+                                                 flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok or inl is None or len(inl) < c.min_pnp_inliers:
+            return self._lost(t_s, ids, uv)
+        inl = inl.reshape(-1)
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[has][inl], self.K, None, rvec, tvec)
+        T_cw = np.eye(4)
+        T_cw[:3, :3], T_cw[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+        T_wc = _inverse(T_cw)
+        mask = np.zeros(len(lm_ids), bool)
+        mask[inl] = True
+        outliers = lm_ids[~mask]
+        for j in outliers:
+            self.landmarks.pop(int(j), None)
+        self._advance(t_s, T_wc)
+        kf = self.keyframes[self._current]
+        if self._wants_keyframe(t_s, kf, ids, uv, int(mask.sum())):
+            n = self._add_keyframe(t_s, T_wc, ids, uv)
+            self.keyframes[n].landmarks_seen = int(mask.sum())
+            self._triangulate(n)
+            moved = self._local_bundle(n)
+            self._T = self.keyframes[n].T_wc.copy()
+            self.counts[KEYFRAME] += 1
+            return OdometryResult(self._T.copy(), KEYFRAME, n, int(mask.sum()), outliers, new_keyframe=n,
+                                  moved=tuple(k for k in moved if k != n))
+        self.counts[TRACKED] += 1
+        return OdometryResult(T_wc, TRACKED, self._current, int(mask.sum()), outliers)
+
+    def _wants_keyframe(self, t_s: float, kf: OdoKeyframe, ids: np.ndarray, uv: np.ndarray, tracked: int) -> bool:
+        c = self.config
+        if tracked < c.keyframe_tracked * max(kf.landmarks_seen, 1) or t_s - kf.t_s > c.max_keyframe_gap_s:
+            return True
+        common, ia, ib = np.intersect1d(kf.ids, ids, return_indices=True)
+        if len(common) < c.min_tracks:
+            return True
+        R_ck = self._T[:3, :3].T @ kf.T_wc[:3, :3]
+        moved = _project(_bearings(kf.uv[ia], self.K) @ R_ck.T, self.K) - uv[ib]
+        return float(np.median(np.linalg.norm(moved, axis=1))) > c.keyframe_parallax_px
+
+    def _lost(self, t_s: float, ids: np.ndarray, uv: np.ndarray) -> OdometryResult:
+        """PnP failed: re-initialise from the predicted pose, keeping the scale of the map."""
+        T = self.predicted(t_s)
+        depths = [self._median_depth(k) for k in list(self.keyframes)[-2:]]
+        depths = [d for d in depths if np.isfinite(d)]
+        self._scale_hint = float(np.median(depths)) if depths else self._scale_hint
+        self.landmarks_lost = len(self.landmarks)
+        self._tracking_landmarks_clear()
+        self._advance(t_s, T)
+        self._ref = (t_s, T.copy(), ids, uv)
+        self.counts[LOST] += 1
+        return OdometryResult(T.copy(), LOST, self._current, 0, np.zeros(0, np.int64))
+
+    def _tracking_landmarks_clear(self) -> None:
+        """Landmarks stay in the map (``map_points``) but no longer anchor tracking."""
+        self._retired = getattr(self, "_retired", {})
+        self._retired.update(self.landmarks)
+        self.landmarks = {}
+
+    # --- keyframes ------------------------------------------------------------------------
+
+    def _add_keyframe(self, t_s: float, T_wc: np.ndarray, ids: np.ndarray, uv: np.ndarray) -> int:
+        n = max(self.keyframes, default=-1) + 1
+        self.keyframes[n] = OdoKeyframe(n, t_s, np.asarray(T_wc, dtype=np.float64).copy(), ids.copy(), uv.copy())
+        self._current = n
+        return n
+
+    def _window(self, n: int) -> list[int]:
+        return sorted(self.keyframes)[-self.config.window:]
+
+    def _triangulate(self, n: int) -> None:
+        """New landmarks from the tracks of keyframe ``n`` that an older window keyframe saw."""
+        c = self.config
+        new = self.keyframes[n]
+        fresh = ~np.isin(new.ids, np.fromiter(self.landmarks, np.int64, len(self.landmarks)))
+        for k in self._window(n)[:-1]:  # oldest first: the widest baseline
+            if not fresh.any():
+                break
+            old = self.keyframes[k]
+            common, ia, ib = np.intersect1d(old.ids, new.ids[fresh], return_indices=True)
+            if not len(common):
+                continue
+            ib = np.flatnonzero(fresh)[ib]
+            X, ang = triangulate(old.T_wc, new.T_wc, _bearings(old.uv[ia], self.K), _bearings(new.uv[ib], self.K))
+            Xa, Xb = _in_camera(old.T_wc, X), _in_camera(new.T_wc, X)
+            err = np.maximum(np.linalg.norm(_project(Xa, self.K) - old.uv[ia], axis=1),
+                             np.linalg.norm(_project(Xb, self.K) - new.uv[ib], axis=1))
+            good = (Xa[:, 2] > 0) & (Xb[:, 2] > 0) & (ang > np.radians(c.min_angle_deg)) & (err < c.max_reprojection_px)
+            for j, x in zip(common[good], X[good]):
+                self.landmarks[int(j)] = x
+            fresh[ib[good]] = False
+
+    def _local_bundle(self, n: int) -> list[int]:
+        """Bundle adjustment over the window's keyframes; removes observations that stay bad."""
+        c = self.config
+        window = self._window(n)
+        lm = self.landmarks
+        kf_rows, lm_rows, uv_rows = [], [], []
+        for k, kfr in self.keyframes.items():
+            sel = np.fromiter((int(j) in lm for j in kfr.ids), bool, len(kfr.ids))
+            if k not in window and k < window[0] - 2 * c.window:
+                continue
+            kf_rows.append(np.full(sel.sum(), k))
+            lm_rows.append(kfr.ids[sel])
+            uv_rows.append(kfr.uv[sel])
+        obs = Observations(np.concatenate(kf_rows), np.concatenate(lm_rows), np.concatenate(uv_rows))
+        seen_in_window = np.unique(obs.lm[np.isin(obs.kf, window)])
+        n_obs = np.bincount(np.searchsorted(seen_in_window, obs.lm[np.isin(obs.lm, seen_in_window)]),
+                            minlength=len(seen_in_window))
+        points_ids = seen_in_window[n_obs >= 2]
+        keep = np.isin(obs.lm, points_ids)
+        obs = Observations(obs.kf[keep], obs.lm[keep], obs.uv[keep])
+        if len(points_ids) < c.min_pnp_inliers:
+            return []
+        used = sorted(set(obs.kf.tolist()))
+        fixed = {k for k in used if k not in window}
+        for k in window:  # two fixed keyframes pin the gauge and the scale
+            if len(fixed) >= 2:
+                break
+            fixed.add(k)
+        poses = {k: self.keyframes[k].T_wc for k in used}
+        points = {int(j): lm[int(j)] for j in points_ids}
+        poses, points = bundle_adjust(poses, points, obs, self.K, fixed, c.bundle)
+        for k, T in poses.items():
+            self.keyframes[k].T_wc = T
+        lm.update(points)
+        err = reprojection_errors(poses, points, obs, self.K)
+        bad = np.unique(obs.lm[err > c.max_reprojection_px])
+        for j in bad:
+            lm.pop(int(j), None)
+        return [k for k in used if k not in fixed]
+
+    # --- results --------------------------------------------------------------------------
+
+    def _median_depth(self, k: int) -> float:
+        kfr = self.keyframes[k]
+        X = [self.landmarks[int(j)] for j in kfr.ids if int(j) in self.landmarks]
+        if not X:
+            return float("nan")
+        return float(np.median(_in_camera(kfr.T_wc, np.stack(X))[:, 2]))
+
+    def keyframe_landmarks(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(track ids, undistorted pixels (N,2), camera-frame points (N,3))`` of the landmarks
+        that keyframe ``k`` saw."""
+        kfr = self.keyframes[k]
+        pool = {**getattr(self, "_retired", {}), **self.landmarks}
+        sel = np.fromiter((int(j) in pool for j in kfr.ids), bool, len(kfr.ids))
+        if not sel.any():
+            return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3))
+        X = np.stack([pool[int(j)] for j in kfr.ids[sel]])
+        return kfr.ids[sel], kfr.uv[sel], _in_camera(kfr.T_wc, X)
+
+    def relative(self, a: int, b: int) -> np.ndarray:
+        """``T_ab`` (4x4): keyframe b's camera in keyframe a's frame."""
+        return _inverse(self.keyframes[a].T_wc) @ self.keyframes[b].T_wc
