@@ -14,10 +14,11 @@ is the first keyframe and the origin.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
+from .frontend.network import PairModel
 from .mapping import geometry
 from .mapping.fusion import FusionConfig, FusionMap
 from .mapping.keyframes import Covisibility, KeyframePolicy
@@ -26,16 +27,10 @@ from .mapping.motion import MotionConfig, MotionModel
 from .mapping.posegraph import PoseGraph
 from .mapping.sim3 import Sim3
 
+__all__ = ["PairModel", "Reconstruction", "TrackingConfig", "WindowPose"]
+
 # What a window's pose is based on.
 KEYFRAME, TRACKED, PREDICTED, RESET = "keyframe", "tracked", "predicted", "reset"
-
-
-class PairModel(Protocol):
-    """What the loop needs of a predictor (:class:`event3r_stream.model.predictor.Predictor`)."""
-
-    def encode(self, vox: Any) -> Any: ...
-    def predict_encoded(self, e1: Any, e2: Any) -> Any: ...
-    def descriptor(self, enc: Any) -> Any: ...
 
 
 @dataclass(frozen=True)
@@ -110,9 +105,10 @@ class Reconstruction:
 
     # --- the loop ------------------------------------------------------------------------
 
-    def encode(self, vox: np.ndarray) -> Any:
-        """The window's encoding (the network's encoder only). It reads no state of the loop, so a
-        runner may call it from another thread, for the next window while ``step`` runs."""
+    def encode(self, vox: np.ndarray, window: Any = None) -> Any:
+        """The window's encoding (the network's encoder only; ``window``, the events, is not needed).
+        It reads no state of the loop, so a runner may call it from another thread, for the next
+        window while ``step`` runs."""
         return self.model.encode(vox)
 
     def step(self, vox: np.ndarray, t_s: float, index: int, encoded: Any | None = None) -> WindowPose:
@@ -334,6 +330,10 @@ class Reconstruction:
             out.append((kf, self.keyframes[kf].t_s, pose, (pose.s * pts[..., 2]).astype(np.float32),
                         np.asarray(conf, dtype=np.float32)))
         return out
+
+    def summary(self) -> dict[str, Any]:
+        """What the run's summary reports about the front end."""
+        return {"mode": "network"}
 
     def map_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(ids, points, confidence)`` of the fused map."""

@@ -40,7 +40,7 @@ from . import interrupts
 from .camera import GridFit
 from .events import Events
 from .io import outputs
-from .pipeline import KEYFRAME, Reconstruction, WindowPose
+from .pipeline import KEYFRAME, WindowPose
 from .poses import tum_rows
 from .voxel import Voxelizer
 from .windowing import EventWindow, Windower
@@ -105,7 +105,7 @@ class Runner:
 
     def __init__(
         self,
-        recon: Reconstruction,
+        recon: Any,
         voxelizer: Voxelizer,
         windower: Windower,
         out_dir: str | Path,
@@ -163,7 +163,7 @@ class Runner:
                 window, queued_at = item
                 t0 = time.perf_counter()
                 vox = self.voxelizer(window.events, window.t0_us, window.dt_us)
-                enc = self.recon.encode(vox)
+                enc = self.recon.encode(vox, window)
                 self.encoded.put((window, queued_at, vox, enc, time.perf_counter() - t0), self.stop)
         except BaseException as exc:  # noqa: BLE001 - handed to the consumer thread
             self._source_error = self._source_error or exc
@@ -302,6 +302,7 @@ class Runner:
             **self.counts(),
             "skipped_windows": int(self.windower.stats.skipped),
             "tracking": dict(self.recon.counts),
+            "frontend": self.recon.summary(),
             "interrupted": self.interrupted,
             "live": self.settings.live,
         }

@@ -1,0 +1,113 @@
+"""The geometric source: event frames -> feature tracks -> monocular odometry over keyframes.
+
+Needs no trained weights. Per window, :meth:`GeometricSource.frame` (keyframe-independent, so
+the runner's encoder thread makes it) builds an 8-bit event frame at sensor resolution on the
+undistorted grid from at least ``events_per_pixel`` events around the window's centre (with the
+previous window's events when the window alone has fewer: sparse sensors track far better with
+them); :meth:`GeometricSource.observe` tracks corners into it and runs the odometry. Between two
+keyframes the source states a relative pose with its noise (:meth:`factor`), and for each
+keyframe the landmarks it saw (:meth:`landmarks`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from ..camera import Camera, GridFit
+from ..eventframe import EventFrames
+from ..events import Events
+from ..mapping.odometry import Odometry, OdometryConfig, OdometryResult
+from ..mapping.sim3 import Sim3
+from ..mapping.tracks import FeatureTracker, TrackerConfig
+from ..windowing import EventWindow
+
+NAME = "geometric"
+
+
+@dataclass(frozen=True)
+class GeometricConfig:
+    """``[frontend]`` settings of the geometric source (nested ``tracker`` / ``odometry`` tables)."""
+
+    frame_kind: str = "count"
+    events_per_pixel: float = 1.0  # the frame holds at least this many events per pixel (from 2 windows at most)
+    rot_sigma: float = 0.003  # stated noise of a keyframe-to-keyframe rotation (rad)
+    trans_sigma: float = 0.02  # ... of its translation, relative to the baseline plus the scene depth / 100
+    scale_sigma: float = 0.02  # ... of its log scale (monocular scale drift per keyframe)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "GeometricConfig":
+        d = dict(d)
+        tracker = TrackerConfig(**d.pop("tracker", {}))
+        odo = dict(d.pop("odometry", {}))
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names}, tracker=tracker, odometry=OdometryConfig(**odo))
+
+
+class GeometricSource:
+    """Frames, tracker and odometry of one sensor (see the module docstring)."""
+
+    name = NAME
+
+    def __init__(self, camera: Camera, config: GeometricConfig = GeometricConfig(), rectify_map: np.ndarray | None = None):
+        self.config = config
+        self.frames = EventFrames(camera, kind=config.frame_kind, rectify_map=rectify_map)
+        self.K = self.frames.camera.K
+        self.tracker = FeatureTracker(config.tracker)
+        self.odometry = Odometry(self.K, config.odometry)
+        self._min_events = int(config.events_per_pixel * camera.width * camera.height)
+        self._previous: Events | None = None  # the encoder thread's last window
+
+    # --- per window -----------------------------------------------------------------------
+
+    def frame(self, window: EventWindow) -> np.ndarray:
+        """The window's event frame (uint8, sensor resolution, undistorted)."""
+        ev, prev = window.events, self._previous
+        self._previous = window.events
+        if len(ev) < self._min_events and prev is not None and len(prev):
+            ev = Events.concatenate([prev, ev])
+        t0, dt = window.t0_us, window.dt_us
+        if len(ev) > self._min_events:  # the events nearest the centre time
+            i = int(np.searchsorted(ev.t, window.t_ref_us))
+            a = min(max(0, i - self._min_events // 2), len(ev) - self._min_events)
+            ev = Events(ev.x[a:a + self._min_events], ev.y[a:a + self._min_events], ev.t[a:a + self._min_events],
+                        ev.p[a:a + self._min_events], ev.width, ev.height)
+        if len(ev):
+            t0, dt = min(t0, int(ev.t[0])), max(window.t_end_us, int(ev.t[-1]) + 1) - min(t0, int(ev.t[0]))
+        return self.frames(ev, t0, dt)
+
+    def observe(self, t_s: float, frame: np.ndarray) -> OdometryResult:
+        """Track the frame and run the odometry: the window's pose in the odometry's world."""
+        tracks = self.tracker.track(frame)
+        result = self.odometry.step(t_s, tracks.ids, tracks.pts)
+        if len(result.outliers):
+            self.tracker.drop(result.outliers)
+        return result
+
+    # --- measurements ---------------------------------------------------------------------
+
+    def factor(self, a: int, b: int) -> tuple[Sim3, np.ndarray]:
+        """``S_ab`` between odometry keyframes (rigid: both in the odometry's units) and its
+        stated sigmas (gtsam order: rotation, translation, log scale)."""
+        T = self.odometry.relative(a, b)
+        c = self.config
+        depth = self.median_depth(a)
+        sig_t = c.trans_sigma * (float(np.linalg.norm(T[:3, 3])) + 0.01 * (depth if np.isfinite(depth) else 1.0))
+        return Sim3(T[:3, :3], T[:3, 3], 1.0), np.array([c.rot_sigma] * 3 + [max(sig_t, 1e-4)] * 3 + [c.scale_sigma])
+
+    def landmarks(self, k: int, grid: GridFit) -> tuple[np.ndarray, np.ndarray]:
+        """Keyframe ``k``'s landmarks on a depth grid: pixels ``(N, 2)`` (grid coordinates) and depth."""
+        _, uv, X = self.odometry.keyframe_landmarks(k)
+        if not len(uv):
+            return np.zeros((0, 2)), np.zeros(0)
+        gu, gv = grid.apply(uv[:, 0], uv[:, 1])
+        return np.stack([gu, gv], axis=1), X[:, 2]
+
+    def median_depth(self, k: int) -> float:
+        """Median landmark depth of keyframe ``k`` (NaN without landmarks)."""
+        _, _, X = self.odometry.keyframe_landmarks(k)
+        return float(np.median(X[:, 2])) if len(X) else float("nan")

@@ -1,0 +1,278 @@
+"""The reconstruction loop of the geometric front end, with Event3R beside it in one graph.
+
+Per window, the geometric source (:mod:`event3r_stream.frontend.geometric`) tracks the event
+frame and gives the window's pose relative to its keyframe; it also decides the keyframes (by
+parallax and track count). Each new keyframe becomes a node of the Sim(3) pose graph with:
+
+* the geometric factor from the previous keyframe (the odometry's bundle-adjusted relative pose);
+* with the network on (``[frontend] mode = "both"``), Event3R factors from the previous
+  ``covisibility`` keyframes, under a robust kernel;
+
+each source's sigmas times the noise scale :class:`~event3r_stream.frontend.SourceWeights`
+learns from its residuals against the optimised graph, so a weak network changes little and a
+strong one dominates. The keyframe's stored pointmap is Event3R's, brought to the landmarks'
+scale and corrected where they measure it (``mapping.densify``), or the landmarks alone without
+the network. Windows are placed as ``S_wk`` (optimised) times the odometry's keyframe-to-window
+pose.
+
+The world is the odometry's: the first window is the origin, and the unit is the first
+keyframe's median landmark depth (``[frontend.odometry] depth_scale``).
+"""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .camera import GridFit
+from .frontend.geometric import GeometricConfig, GeometricSource
+from .frontend.network import NetworkSource
+from .frontend.weights import SourceWeights, WeightsConfig
+from .mapping import densify, geometry
+from .mapping.fusion import FusionConfig, FusionMap
+from .mapping.odometry import HELD, KEYFRAME as ODO_KEYFRAME, LOST
+from .mapping.posegraph import PoseGraph
+from .mapping.sim3 import Sim3
+from .pipeline import KEYFRAME, PREDICTED, RESET, TRACKED, WindowPose
+from .windowing import EventWindow
+
+MODES = ("geometric", "network", "both")
+
+
+@dataclass(frozen=True)
+class FusedConfig:
+    """``[frontend]`` (mode, geometric settings, weights, densify) and ``[fusion]`` of the pipeline config."""
+
+    mode: str = "both"
+    covisibility: int = 2  # Event3R factors from a new keyframe to this many previous keyframes
+    voxel_fraction: float = 0.01  # fusion voxel edge relative to the first keyframe's median depth
+    recent_windows: int = 64  # windows kept (float16 voxels) so that a keyframe chosen late can be encoded
+    geometric: GeometricConfig = field(default_factory=GeometricConfig)
+    weights: WeightsConfig = field(default_factory=WeightsConfig)
+    densify: densify.DensifyConfig = field(default_factory=densify.DensifyConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+
+    @classmethod
+    def from_dict(cls, cfg: dict[str, Any]) -> "FusedConfig":
+        """From the pipeline config's tables (missing values keep their defaults)."""
+        fe = dict(cfg.get("frontend", {}))
+        mode = str(fe.pop("mode", "both"))
+        if mode not in MODES:
+            raise ValueError(f"[frontend] mode must be one of {MODES}, got {mode!r}")
+        weights = WeightsConfig(**fe.pop("weights", {}))
+        dens = densify.DensifyConfig(**fe.pop("densify", {}))
+        own = {k: fe.pop(k) for k in ("covisibility", "recent_windows") if k in fe}
+        return cls(mode=mode, **own, voxel_fraction=cfg.get("tracking", {}).get("voxel_fraction", 0.01),
+                   geometric=GeometricConfig.from_dict(fe), weights=weights, densify=dens,
+                   fusion=FusionConfig(**cfg.get("fusion", {})))
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """What the encoder thread makes of a window: the event frame and (network on) the encoding."""
+
+    frame: np.ndarray
+    encoded: Any | None
+
+
+@dataclass
+class _Window:
+    t_s: float
+    vox: np.ndarray  # float16
+    encoded: Any | None
+
+
+class FusedReconstruction:
+    """Geometric tracking and keyframes, Event3R factors and pointmaps, one pose graph, fusion."""
+
+    def __init__(self, geometric: GeometricSource, network: NetworkSource | None, K: np.ndarray,
+                 size: tuple[int, int], grid: GridFit, config: FusedConfig = FusedConfig()):
+        """``K``, ``size = (width, height)`` and ``grid`` (sensor -> grid) describe the depth grid
+        the keyframe pointmaps live on (the model's)."""
+        self.geo = geometric
+        self.net = network
+        self.K = np.asarray(K, dtype=np.float64)
+        self.size = size
+        self.grid = grid
+        self.config = config
+        self.graph = PoseGraph()
+        self.weights = SourceWeights(config.weights)
+        self.fmap: FusionMap | None = None
+        self.keyframes: dict[int, float] = {}  # id -> t_s
+        self.current = -1
+        self.counts = {KEYFRAME: 0, TRACKED: 0, PREDICTED: 0, RESET: 0, "rotation_only": 0}
+        self._recent: collections.OrderedDict[float, _Window] = collections.OrderedDict()
+        self._encodings: dict[int, Any] = {}
+        self._factors: dict[str, list[tuple[int, float]]] = {"geometric": [], "network": []}  # (id, scale at add)
+
+    # --- the loop ------------------------------------------------------------------------
+
+    def encode(self, vox: np.ndarray, window: EventWindow) -> Prepared:
+        """The window's frame and encoding: keyframe-independent, so the runner's encoder thread
+        makes them for the next window while ``step`` runs."""
+        return Prepared(self.geo.frame(window), None if self.net is None else self.net.encode(vox))
+
+    def step(self, vox: np.ndarray, t_s: float, index: int, encoded: Prepared) -> WindowPose:
+        """Process one window (``encoded``: its :meth:`encode`) at its centre-bin time ``t_s``."""
+        if self.net is not None:
+            self._remember(t_s, vox, encoded.encoded)
+        r = self.geo.observe(t_s, encoded.frame)
+        moved: tuple[int, ...] = ()
+        if r.new_keyframe is not None:
+            moved = self._keyframes_from_odometry(r.moved)
+        if r.status == ODO_KEYFRAME:
+            status = KEYFRAME
+        elif r.status == HELD:
+            status = PREDICTED
+        elif r.status == LOST:
+            status = RESET
+        else:
+            status = TRACKED
+            if r.keyframe < 0:
+                self.counts["rotation_only"] += 1
+        self.counts[status] += 1
+        return WindowPose(index, t_s, self._world_pose(r.T_wc, r.keyframe), max(r.keyframe, 0),
+                          float(r.inliers), status, moved)
+
+    def _world_pose(self, T_odo: np.ndarray, kf: int) -> np.ndarray:
+        """The odometry's pose re-anchored on the optimised pose of its keyframe."""
+        if kf < 0 or kf not in self.keyframes:
+            return T_odo
+        T_kc = np.linalg.inv(self.geo.odometry.keyframes[kf].T_wc) @ T_odo
+        return (self.graph.pose(kf) @ Sim3(T_kc[:3, :3], T_kc[:3, 3], 1.0)).T_wc
+
+    def _remember(self, t_s: float, vox: np.ndarray, enc: Any) -> None:
+        self._recent[t_s] = _Window(t_s, vox.astype(np.float16), enc)
+        while len(self._recent) > self.config.recent_windows:
+            self._recent.popitem(last=False)
+
+    # --- keyframes -------------------------------------------------------------------------
+
+    def _keyframes_from_odometry(self, odo_moved: tuple[int, ...]) -> tuple[int, ...]:
+        """Graph nodes, factors and pointmaps for the odometry's keyframes not in the graph yet."""
+        odo = self.geo.odometry
+        new = sorted(k for k in odo.keyframes if k not in self.keyframes)
+        for k in new:
+            self._add_keyframe(k)
+        moved = set(self.graph.update())
+        self._learn_weights()
+        moved |= {k for k in odo_moved if k in self.keyframes}
+        moved -= set(new)
+        if moved and self.fmap is not None:
+            self.fmap.set_poses({k: self.graph.pose(k) for k in moved if k in self.fmap})
+        self.current = new[-1]
+        return tuple(sorted(moved))
+
+    def _add_keyframe(self, k: int) -> None:
+        odo = self.geo.odometry.keyframes[k]
+        self.keyframes[k] = odo.t_s
+        prev = [p for p in sorted(self.keyframes) if p < k]
+        if prev:
+            p = prev[-1]
+            S_pk = self.graph.pose(p) @ Sim3.from_pose(np.linalg.inv(self.geo.odometry.keyframes[p].T_wc) @ odo.T_wc, 1.0)
+            self.graph.add_keyframe(k, S_pk)
+            S, sig = self.geo.factor(p, k)
+            self._add_factor("geometric", p, k, S, sig, robust=False)
+        else:
+            self.graph.add_keyframe(k, Sim3.from_pose(odo.T_wc, 1.0))
+        pts, conf, ba_prev = self._pointmap(k, prev[-self.config.covisibility:] if prev else [])
+        if self.fmap is None:
+            depth = np.nanmedian(pts[..., 2]) if np.isfinite(pts[..., 2]).any() else 1.0
+            voxel = self.config.voxel_fraction * (float(depth) if np.isfinite(depth) and depth > 0 else 1.0)
+            self.fmap = FusionMap(FusionConfig(**{**self.config.fusion.__dict__, "voxel_size": voxel}))
+        self.fmap.add_keyframe(k, pts, conf, self.graph.pose(k))
+        for p, (ab, ba) in ba_prev.items():  # Event3R factors to the previous keyframes
+            try:
+                rel = self.net.relative(ab, ba, self.fmap.keyframe(p)[0], pts)
+            except ValueError:
+                continue
+            self._add_factor("network", p, k, rel.S, rel.sigmas, robust=True)
+
+    def _pointmap(self, k: int, previous: list[int]) -> tuple[np.ndarray, np.ndarray, dict]:
+        """Keyframe ``k``'s stored pointmap (its frame, world units) and the pairs with ``previous``."""
+        W, H = self.size
+        uv, z = self.geo.landmarks(k, self.grid)
+        enc = self._encoding(k)
+        pairs: dict[int, tuple[geometry.PairOutput, geometry.PairOutput]] = {}
+        if enc is None:
+            return (*densify.to_pointmap(densify.landmark_depth((H, W), uv, z, self.config.densify), self.K), pairs)
+        for p in previous:
+            enc_p = self._encodings.get(p)
+            if enc_p is not None:
+                pairs[p] = self.net.pair(enc_p, enc)
+        if pairs:
+            net_pts = pairs[previous[-1]][1].pts1  # order (k, p): k's points in k's frame
+        else:
+            net_pts = self.net.pair(enc, enc)[0].pts1
+        corrected = densify.correct_depth(net_pts[..., 2], uv, z, self.config.densify)
+        if not np.isfinite(corrected.scale):  # too few landmarks: chain the scale from the previous keyframe
+            corrected = self._chained(corrected, net_pts, previous)
+        return (*densify.to_pointmap(corrected, self.K), pairs)
+
+    def _chained(self, corrected: densify.CorrectedDepth, net_pts: np.ndarray, previous: list[int]
+                 ) -> densify.CorrectedDepth:
+        """Without landmarks, scale the network's depth to the previous keyframe's median depth."""
+        ref = 1.0
+        if previous and self.fmap is not None and previous[-1] in self.fmap:
+            z = self.fmap.keyframe(previous[-1])[0][..., 2]
+            ref = float(np.nanmedian(z)) if np.isfinite(z).any() else 1.0
+        med = float(np.nanmedian(net_pts[..., 2]))
+        s = ref / med if med > 0 else 1.0
+        return densify.CorrectedDepth(corrected.depth * s, corrected.conf, float("nan"), corrected.landmarks)
+
+    def _encoding(self, k: int) -> Any | None:
+        """Keyframe ``k``'s encoding (from the recent windows), kept for the next keyframes' pairs."""
+        if self.net is None:
+            return None
+        t = self.keyframes[k]
+        w = self._recent.get(t)
+        if w is None:
+            return None
+        enc = w.encoded if w.encoded is not None else self.net.encode(w.vox.astype(np.float32))
+        self._encodings[k] = enc
+        for old in sorted(self._encodings)[: -self.config.covisibility - 1]:
+            del self._encodings[old]
+        return enc
+
+    # --- factors and weights --------------------------------------------------------------
+
+    def _add_factor(self, source: str, a: int, b: int, S: Sim3, sigmas: np.ndarray, robust: bool) -> None:
+        scale = self.weights.scale(source)
+        fid = self.graph.add_between(a, b, S, np.asarray(sigmas) * scale, loop=robust)
+        self._factors[source].append((fid, scale))
+
+    def _learn_weights(self) -> None:
+        """Each source's noise scale from its recent factors' residuals (chi2 with stated sigmas)."""
+        poses = self.graph.poses()
+        for source, factors in self._factors.items():
+            recent = factors[-self.config.weights.recent:]
+            if recent:
+                chi = [self.graph.factor_chi2(fid, poses) * scale**2 for fid, scale in recent]
+                self.weights.observe(source, chi)
+
+    # --- results ---------------------------------------------------------------------------
+
+    def keyframe_states(self) -> list[tuple[int, float, Sim3, np.ndarray, np.ndarray]]:
+        """``(id, t_s, S_wk, depth (H,W) in world scale, conf)`` of every keyframe, by id."""
+        if self.fmap is None:
+            return []
+        out = []
+        for kf in sorted(self.fmap.keyframes):
+            pts, conf, pose = self.fmap.keyframe(kf)
+            depth = np.nan_to_num(pose.s * pts[..., 2], nan=0.0)
+            out.append((kf, self.keyframes[kf], pose, depth.astype(np.float32), np.asarray(conf, np.float32)))
+        return out
+
+    def map_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(ids, points, confidence)`` of the fused map."""
+        if self.fmap is None:
+            return np.zeros(0, np.uint64), np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+        return self.fmap.points()
+
+    def summary(self) -> dict[str, Any]:
+        """What the run's summary reports about the sources: their counts and learned noise scales."""
+        return {"mode": self.config.mode, "odometry": dict(self.geo.odometry.counts),
+                "tracker": dict(self.geo.tracker.stats), "noise_scale": self.weights.summary()}
