@@ -3,8 +3,10 @@
 One Levenberg-Marquardt solve over a sliding set of keyframes (``Pose3``, camera-to-world) and
 the landmarks they see (``Point3``), each observation a ``GenericProjectionFactorCal3_S2`` under
 a Huber kernel (a track that slid off its corner is down-weighted, not followed). Keyframes
-named ``fixed`` (those outside the window that see the same landmarks, and enough of the oldest
-ones to pin the monocular gauge: 6 degrees of freedom and the scale) get tight priors.
+named ``fixed`` (those outside the window that see the same landmarks) get tight priors. The
+monocular gauge (6 degrees of freedom and the scale) needs two fixed keyframes, or one and a
+``scale_anchor``: a range factor that keeps the distance between two keyframes' centres, so that
+the second keyframe's direction and rotation stay free (the initial pair's errors are not frozen).
 """
 
 from __future__ import annotations
@@ -59,13 +61,15 @@ def reprojection_errors(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarra
 
 
 def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], obs: Observations,
-                  K: np.ndarray, fixed: set[int], config: BundleConfig = BundleConfig()
+                  K: np.ndarray, fixed: set[int], config: BundleConfig = BundleConfig(),
+                  scale_anchor: tuple[int, int] | None = None
                   ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
     """Refine the keyframe poses ``T_wc`` (4x4) and landmark ``points`` (3,) from ``obs``.
 
     Returns the refined poses (fixed ones unchanged) and points. Every observed keyframe and
     landmark must be in ``T_wc`` / ``points``; ``fixed`` must hold at least two keyframes seeing
-    common landmarks, or the monocular problem keeps a scale freedom.
+    common landmarks, or one keyframe and a ``scale_anchor`` ``(a, b)`` whose centre distance is kept;
+    otherwise the monocular problem keeps a scale freedom.
     """
     cal = gtsam.Cal3_S2(float(K[0, 0]), float(K[1, 1]), float(K[0, 1]), float(K[0, 2]), float(K[1, 2]))
     pix = gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma)
@@ -78,6 +82,11 @@ def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], ob
         values.insert(_X(kf), pose)
         if kf in fixed:
             graph.add(gtsam.PriorFactorPose3(_X(kf), pose, prior))
+    if scale_anchor is not None:
+        a, b = scale_anchor
+        dist = float(np.linalg.norm(np.asarray(T_wc[a])[:3, 3] - np.asarray(T_wc[b])[:3, 3]))
+        sigma = gtsam.noiseModel.Isotropic.Sigma(1, max(dist, 1e-9) * 1e-4)
+        graph.add(gtsam.RangeFactorPose3(_X(a), _X(b), dist, sigma))
     for j, X in points.items():
         values.insert(_L(j), np.asarray(X, dtype=np.float64))
     for kf, lm, uv in zip(obs.kf.tolist(), obs.lm.tolist(), obs.uv.astype(np.float64)):

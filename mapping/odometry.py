@@ -148,6 +148,7 @@ class Odometry:
         self.config = config
         self.keyframes: dict[int, OdoKeyframe] = {}
         self.landmarks: dict[int, np.ndarray] = {}  # track id -> world point
+        self.retired: dict[int, np.ndarray] = {}  # landmarks of maps given up on LOST (their keyframes keep them)
         self.counts = {s: 0 for s in (INIT, ROTATION, TRACKED, KEYFRAME, HELD, LOST)}
         self._T = np.eye(4) if origin is None else np.asarray(origin, dtype=np.float64)
         self._prev_T = self._T.copy()
@@ -329,17 +330,16 @@ class Odometry:
         depths = [self._median_depth(k) for k in list(self.keyframes)[-2:]]
         depths = [d for d in depths if np.isfinite(d)]
         self._scale_hint = float(np.median(depths)) if depths else self._scale_hint
-        self.landmarks_lost = len(self.landmarks)
-        self._tracking_landmarks_clear()
+        self._retire_landmarks()
         self._advance(t_s, T)
         self._ref = (t_s, T.copy(), ids, uv)
         self.counts[LOST] += 1
         return OdometryResult(T.copy(), LOST, self._current, 0, np.zeros(0, np.int64))
 
-    def _tracking_landmarks_clear(self) -> None:
-        """Landmarks stay in the map (``map_points``) but no longer anchor tracking."""
-        self._retired = getattr(self, "_retired", {})
-        self._retired.update(self.landmarks)
+    def _retire_landmarks(self) -> None:
+        """The landmarks no longer anchor tracking but stay in ``retired``, so that the keyframes
+        that saw them keep their points (``keyframe_landmarks``)."""
+        self.retired.update(self.landmarks)
         self.landmarks = {}
 
     # --- keyframes ------------------------------------------------------------------------
@@ -399,13 +399,17 @@ class Odometry:
             return []
         used = sorted(set(obs.kf.tolist()))
         fixed = {k for k in used if k not in window}
-        for k in window:  # two fixed keyframes pin the gauge and the scale
-            if len(fixed) >= 2:
-                break
-            fixed.add(k)
+        free = [k for k in used if k not in fixed]
+        anchor = None  # fewer than two fixed keyframes: the scale is kept by a range factor
+        if not fixed and len(free) >= 2:
+            fixed, anchor = {free[0]}, (free[0], free[1])
+        elif len(fixed) == 1 and free:
+            anchor = (next(iter(fixed)), free[0])
+        if len(fixed) + (anchor is not None) < 2:
+            return []
         poses = {k: self.keyframes[k].T_wc for k in used}
         points = {int(j): lm[int(j)] for j in points_ids}
-        poses, points = bundle_adjust(poses, points, obs, self.K, fixed, c.bundle)
+        poses, points = bundle_adjust(poses, points, obs, self.K, fixed, c.bundle, scale_anchor=anchor)
         for k, T in poses.items():
             self.keyframes[k].T_wc = T
         lm.update(points)
@@ -428,7 +432,7 @@ class Odometry:
         """``(track ids, undistorted pixels (N,2), camera-frame points (N,3))`` of the landmarks
         that keyframe ``k`` saw."""
         kfr = self.keyframes[k]
-        pool = {**getattr(self, "_retired", {}), **self.landmarks}
+        pool = {**self.retired, **self.landmarks}
         sel = np.fromiter((int(j) in pool for j in kfr.ids), bool, len(kfr.ids))
         if not sel.any():
             return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3))
