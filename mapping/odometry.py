@@ -6,9 +6,10 @@ whether the window became a keyframe. No trained weight is involved.
 
 * **Initialisation.** Against a reference frame, the rotation that best maps its bearings onto
   the current ones is fitted first. While the tracks' parallax left after that rotation stays
-  under ``init_parallax_px`` the motion is (close to) a pure rotation: the window gets the
-  rotation and no translation (``ROTATION``); the reference moves on when too few of its tracks
-  remain. Once there is parallax, a 5-point RANSAC essential matrix gives the relative pose and
+  under ``init_parallax_px`` (median, pixels) the motion is (close to) a pure rotation: the
+  window gets a rotation and no translation (``ROTATION``), fitted against the world rays of
+  every track seen so far (landmarks at infinity), so that it does not drift as the reference
+  moves on (when too few of its tracks remain). Once there is parallax, a 5-point RANSAC essential matrix gives the relative pose and
   the inliers are triangulated; the map's scale is set so that the reference's median landmark
   depth is ``depth_scale``.
 * **Tracking.** PnP-RANSAC of the tracked landmarks from the constant-velocity prediction, then
@@ -44,7 +45,7 @@ class OdometryConfig:
     """Settings of :class:`Odometry` (``[frontend]`` of the pipeline config)."""
 
     min_tracks: int = 15  # fewer live tracks: the window keeps the last pose (HELD)
-    init_parallax_px: float = 8.0  # median flow (or 3x the parallax left by the rotation) to try initialising
+    init_parallax_px: float = 1.5  # median parallax left by the best rotation to try initialising
     init_min_inliers: int = 40
     depth_scale: float = 1.0  # the reference's median landmark depth at initialisation (world units)
     ransac_px: float = 1.0  # essential-matrix RANSAC threshold (pixels)
@@ -155,6 +156,7 @@ class Odometry:
         self._prev_t: float | None = None
         self._t: float | None = None
         self._ref: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None  # t, T_wc, ids, uv
+        self._rays: dict[int, np.ndarray] = {}  # before initialisation: track id -> world bearing
         self._scale_hint: float | None = None  # median landmark depth to re-initialise with
         self._current = -1
 
@@ -214,23 +216,23 @@ class Odometry:
         common, ia, ib = np.intersect1d(ids_ref, ids, return_indices=True)
         if len(common) < c.min_tracks:  # the reference is lost from view: start again from here
             self._ref = (t_s, self._T.copy(), ids, uv)
-            return self._rotation_result(t_s, self._T, len(common), np.zeros(0, np.int64))
+            return self._rotation_result(t_s, self._T, len(common), np.zeros(0, np.int64), ids, uv)
         p0, p1 = uv_ref[ia], uv[ib]
         f0, f1 = _bearings(p0, self.K), _bearings(p1, self.K)
         R_10, rot_in = rotation_between(f0, f1)
         parallax = np.linalg.norm(_project(f0 @ R_10.T, self.K) - p1, axis=1)
         outliers = common[~rot_in & (parallax > 5 * max(np.median(parallax), 1.0))]
         T_rot = T_ref.copy()
-        T_rot[:3, :3] = T_ref[:3, :3] @ R_10.T
-        raw = float(np.median(np.linalg.norm(p1 - p0, axis=1)))
-        if max(float(np.median(parallax)) * 3, raw) < c.init_parallax_px:
-            return self._rotation_result(t_s, T_rot, int(rot_in.sum()), outliers)
+        T_rot[:3, :3] = self._ray_rotation(ids, uv, T_ref[:3, :3] @ R_10.T)
+        if float(np.median(parallax)) < c.init_parallax_px:
+            return self._rotation_result(t_s, T_rot, int(rot_in.sum()), outliers, ids, uv)
         made = self._two_view(t_s, T_ref, common, p0, p1)
         if made is None or made[1].sum() < 1.5 * rot_in.sum():  # the rotation explains as much: no baseline yet
-            return self._rotation_result(t_s, T_rot, int(rot_in.sum()), outliers)
+            return self._rotation_result(t_s, T_rot, int(rot_in.sum()), outliers, ids, uv)
         T_cur, inl = made
         self._advance(t_s, T_cur)
         self._ref = None
+        self._rays = {}
         kf0 = self._add_keyframe(t_ref, T_ref, ids_ref, uv_ref)
         kf1 = self._add_keyframe(t_s, T_cur, ids, uv)
         self.keyframes[kf1].landmarks_seen = len(self.landmarks)
@@ -240,7 +242,24 @@ class Odometry:
         return OdometryResult(self._T.copy(), KEYFRAME, kf1, int(inl.sum()), common[~inl], new_keyframe=kf1,
                               moved=tuple(k for k in moved if k != kf1) + (kf0,))
 
-    def _rotation_result(self, t_s: float, T: np.ndarray, inliers: int, outliers: np.ndarray) -> OdometryResult:
+    def _ray_rotation(self, ids: np.ndarray, uv: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+        """``R_wc`` that maps the tracks' bearings onto their world rays (landmarks at infinity):
+        every track seen so far votes, so the rotation does not drift by chaining references."""
+        has = np.fromiter((int(j) in self._rays for j in ids), bool, len(ids))
+        if has.sum() < self.config.min_tracks:
+            return fallback
+        f_w = np.stack([self._rays[int(j)] for j in ids[has]])
+        R, inl = rotation_between(_bearings(uv[has], self.K), f_w)
+        return R if inl.sum() >= self.config.min_tracks else fallback
+
+    def _rotation_result(self, t_s: float, T: np.ndarray, inliers: int, outliers: np.ndarray,
+                         ids: np.ndarray, uv: np.ndarray) -> OdometryResult:
+        """A window placed by rotation alone; its new tracks get world rays from this rotation."""
+        f_w = _bearings(uv, self.K) @ T[:3, :3].T
+        for j, f in zip(ids.tolist(), f_w):
+            self._rays.setdefault(j, f)
+        for j in outliers.tolist():
+            self._rays.pop(j, None)
         self._advance(t_s, T)
         self.counts[ROTATION] += 1
         return OdometryResult(self._T.copy(), ROTATION, self._current, inliers, outliers)
@@ -333,6 +352,7 @@ class Odometry:
         self._retire_landmarks()
         self._advance(t_s, T)
         self._ref = (t_s, T.copy(), ids, uv)
+        self._rays = {}
         self.counts[LOST] += 1
         return OdometryResult(T.copy(), LOST, self._current, 0, np.zeros(0, np.int64))
 
