@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from threadpoolctl import threadpool_limits
 
-from event3r_stream.commands._pipeline import build_runner, load_model
+from event3r_stream.assembly import build_runner, load_model
 from event3r_stream.config import load_config
 from event3r_stream.events import Events
 from event3r_stream.io import open_recording

@@ -19,6 +19,9 @@ from .events import Events
 from .frontend.geometric import GeometricSource
 from .frontend.network import NetworkSource
 from .fused import FusedConfig, FusedReconstruction
+from .mapping.fusion import FusionConfig, FusionMap
+from .mapping.geometry import depth_to_pointmap
+from .mapping.sim3 import Sim3
 from .pipeline import Reconstruction, TrackingConfig
 from .runner import Runner, RunSettings
 from .voxel import Voxelizer
@@ -79,8 +82,21 @@ def warm_up(cfg: dict[str, Any], predictor, windows: int = 3) -> dict[str, int]:
                                     rng.choice([-1, 1], n), mc.width, mc.height)
         window = EventWindow(events, k * dt, dt, k)
         grid = vox(events, k * dt, dt)
-        recon.step(grid, window.t_ref_s, k, encoded=recon.encode(grid, window))
+        prepared = recon.encode(grid, window)
+        recon.step(grid, window.t_ref_s, k, encoded=prepared)
+    if recon.fmap is None:  # noise makes no keyframe for the geometric front end: warm fusion and pairs apart
+        _warm_fusion(recon)
+        encoded = getattr(prepared, "encoded", None)
+        if encoded is not None:
+            predictor.predict_encoded(encoded, encoded)
     return recon.counts
+
+
+def _warm_fusion(recon: Reconstruction | FusedReconstruction) -> None:
+    """Load the fusion map's compiled kernels on a throwaway map of a plane."""
+    W, H = recon.size
+    pts = depth_to_pointmap(np.full((H, W), 2.0, np.float32), recon.K)
+    FusionMap(FusionConfig(voxel_size=0.05, min_conf=1.0)).add_keyframe(0, pts, np.ones((H, W), np.float32), Sim3.identity())
 
 
 def build_runner(

@@ -276,7 +276,7 @@ class Runner:
         return {
             "events": int(self.events),
             "windows": len(self.rows),
-            "keyframes": len(self.recon.keyframes) or (1 if self.rows else 0),
+            "keyframes": 0 if self.recon.fmap is None else len(self.recon.fmap.keyframes),
             "dropped_windows": int(self.queue.dropped),
             "map_points": 0 if self.recon.fmap is None else len(self.recon.fmap),
             "stream_s": float(self.stream_s),

@@ -44,3 +44,26 @@ kept in ``fmap``; ``ab`` = model(keyframe, window), ``ba`` = model(window, keyfr
 stored[candidate])`` (or ``None``). ``tests/test_mapping_pipeline.py`` runs exactly this loop on a
 simulated camera. Offline, ``alignment.global_alignment`` refines N views jointly.
 """
+
+from __future__ import annotations
+
+import re
+from importlib import metadata
+
+GTSAM_MINIMUM = (4, 3)  # Similarity3 values and factors (4.2 refuses them)
+
+
+def check_gtsam_version(installed: str) -> None:
+    """Raise ImportError naming the version needed when ``installed`` is older than 4.3."""
+    numbers = tuple(int(n) for n in re.findall(r"\d+", installed)[:2])
+    if numbers < GTSAM_MINIMUM:
+        need = ".".join(map(str, GTSAM_MINIMUM))
+        raise ImportError(f"event3r-stream needs gtsam >= {need} (Similarity3 factors); gtsam {installed} is "
+                          f"installed: pip install 'gtsam>={need}'")
+
+
+try:
+    check_gtsam_version(metadata.version("gtsam"))
+except metadata.PackageNotFoundError:  # a build from source, without package metadata: trust it
+    pass
+

@@ -147,3 +147,18 @@ def test_update_reports_the_keyframes_that_moved(loop) -> None:
     assert g.update() == list(range(N + 1))  # a loop closure may move every keyframe
     after = g.poses()
     assert max(before[k].distance(after[k])[1] for k in range(N)) > 0.01
+
+
+@pytest.mark.parametrize("installed", ["4.2", "4.2.0", "4.1.1", "3.9"])
+def test_an_older_gtsam_is_refused_at_import_with_the_version_needed(installed):
+    from event3r_stream.mapping import check_gtsam_version
+
+    with pytest.raises(ImportError, match=r"gtsam >= 4\.3.*pip install 'gtsam>=4\.3'"):
+        check_gtsam_version(installed)
+
+
+@pytest.mark.parametrize("installed", ["4.3", "4.3.0", "4.3a0", "5.0.1"])
+def test_gtsam_4_3_and_newer_are_accepted(installed):
+    from event3r_stream.mapping import check_gtsam_version
+
+    check_gtsam_version(installed)

@@ -21,7 +21,7 @@ import torch
 from threadpoolctl import threadpool_info
 
 from event3r_stream.cli import main
-from event3r_stream.commands._pipeline import build_runner
+from event3r_stream.assembly import build_runner
 from event3r_stream.config import load_config
 from event3r_stream.errors import InputError
 from event3r_stream.io import open_recording, outputs
@@ -150,9 +150,11 @@ def test_encoding_ahead_on_its_own_thread_gives_the_poses_of_the_plain_loop(sequ
         runner = build_runner(cfg, rec.camera, tmp_path / "threads", live=False, predictor=predictor)
         summary = runner.run(rec.chunks(), rec.time_range()[1] + 1)
         fresh = build_runner(cfg, rec.camera, tmp_path / "plain", live=False, predictor=predictor)
-        plain = fresh.recon  # the same loop, each window encoded inside step
-        poses = [plain.step(fresh.voxelizer(w.events, w.t0_us, w.dt_us), w.t_ref_s, w.index)
-                 for w in fresh.windower.windows(rec.chunks(), rec.time_range()[1] + 1)]
+        plain = fresh.recon  # the same loop, each window encoded just before its step
+        poses = []
+        for w in fresh.windower.windows(rec.chunks(), rec.time_range()[1] + 1):
+            vox = fresh.voxelizer(w.events, w.t0_us, w.dt_us)
+            poses.append(plain.step(vox, w.t_ref_s, w.index, encoded=plain.encode(vox, w)))
     rows = outputs.read_trajectory(tmp_path / "threads" / "trajectory.tum")
     assert len(rows) == len(poses) == summary["windows"] == 15
     np.testing.assert_allclose(rows, np.array([tum_rows([p.t_s], p.T_wc)[0] for p in poses]), atol=1e-6)
@@ -166,11 +168,11 @@ def test_an_error_on_the_encoder_thread_ends_the_run_with_it_and_keeps_the_outpu
         runner = build_runner(cfg, rec.camera, tmp_path / "fail", live=False, predictor=predictor)
         encode, calls = runner.recon.encode, []
 
-        def failing(vox):
+        def failing(vox, window):
             calls.append(1)
             if len(calls) == 5:
                 raise RuntimeError("encoder broke on window 5")
-            return encode(vox)
+            return encode(vox, window)
 
         runner.recon.encode = failing
         with pytest.raises(RuntimeError, match="window 5"):
@@ -251,7 +253,7 @@ def test_warm_up_loads_the_compiled_kernels_and_steps_the_loop(checkpoint):
     # a fresh process: in this one earlier tests have long loaded the kernels
     code = (
         "import sys\n"
-        "from event3r_stream.commands._pipeline import warm_up\n"
+        "from event3r_stream.assembly import warm_up\n"
         "from event3r_stream.config import load_config\n"
         "from event3r_stream.mapping import fusion\n"
         "from event3r_stream.model import Predictor\n"
