@@ -8,7 +8,10 @@
    over and over, time-shifted, so that the camera keeps revisiting the same room and the map
    stops growing; RSS is sampled every simulated minute (floor: flat once the map stops growing).
 
-    .venv/bin/python bench/pipeline.py [--minutes 10] [--threads N] [--checkpoint PATH]
+   The realtime factor of the configured front end (geometric + Event3R by default) is printed
+   next to the network-only loop's on the same recording, both measured in this run.
+
+    .venv/bin/python bench/pipeline.py [--minutes 10] [--threads N] [--checkpoint PATH] [--sequence FILE.h5]
 """
 
 from __future__ import annotations
@@ -70,8 +73,25 @@ def plain_loop_ms(cfg: dict, predictor, rec, out: Path) -> float:
     windows = list(plain.windower.windows(rec.chunks(), rec.time_range()[1] + 1))
     t0 = time.perf_counter()
     for w in windows:
-        plain.recon.step(plain.voxelizer(w.events, w.t0_us, w.dt_us), w.t_ref_s, w.index)
+        vox = plain.voxelizer(w.events, w.t0_us, w.dt_us)
+        plain.recon.step(vox, w.t_ref_s, w.index, encoded=plain.recon.encode(vox, w))
     return (time.perf_counter() - t0) / len(windows) * 1e3
+
+
+def front_end_ratio(cfg: dict, predictor, path: Path, out: Path) -> None:
+    """Realtime factor of the configured front end and of the network-only loop on the same
+    recording, one after the other in this run."""
+    factors = {}
+    with open_recording(path) as rec:
+        for mode in (cfg.get("frontend", {}).get("mode", "both"), "network"):
+            mode_cfg = {**cfg, "frontend": {**cfg.get("frontend", {}), "mode": mode}}
+            t0 = (rec.time_range()[0] // 50_000) * 50_000
+            runner = build_runner(mode_cfg, rec.camera, out / f"{path.stem}_{mode}", live=False, predictor=predictor,
+                                  origin_us=t0)
+            factors[mode] = runner.run(rec.chunks(t0), rec.time_range()[1] + 1)["realtime_factor"]
+    (mode, rtf), (_, ref) = factors.items()
+    print(f"  {path.stem}: realtime factor with the {mode} front end {rtf:.2f} (floor 1.0), network only {ref:.2f} "
+          f"(same run): {rtf / ref:.2f}x")
 
 
 def looped(rec, minutes: float) -> Iterator[Events]:
@@ -90,6 +110,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the config's)")
     ap.add_argument("--checkpoint", default="default")
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
+    ap.add_argument("--sequence", type=Path, action="append", default=[],
+                    help="also compare the front ends' realtime factors on this recording (repeatable)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     cfg = load_config("pipeline", "default")
@@ -112,6 +134,8 @@ def main() -> None:
               f"{s['compute_ms_p50']:.1f} ms, p95 {s['compute_ms_p95']:.1f} ms; "
               f"end-to-end latency p50 {s['latency_ms_p50']:.1f} ms, p95 {s['latency_ms_p95']:.1f} ms")
         print(f"  bare model per window (same run) {ref:.1f} ms: pipeline/model = {s['compute_ms_p50'] / ref:.2f}x")
+        for extra in [seq, *args.sequence]:
+            front_end_ratio(cfg, predictor, extra, args.out)
 
         samples: list[tuple[float, float, int, int, float]] = []  # minute, RSS, cells, keyframes, RTF
         no_flush = {**cfg, "run": {**cfg["run"], "flush_s": 1e9}}  # outputs once, at the end

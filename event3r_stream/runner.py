@@ -318,8 +318,7 @@ class Runner:
             cached = self._depth_cache.get(kf)
             if cached is None or kf == current:
                 z = d / S.s  # depth in the keyframe's own frame: independent of later pose changes
-                cached = (resample_to_sensor(z, self.voxelizer.grid, W, H),
-                          resample_to_sensor(c, self.voxelizer.grid, W, H))
+                cached = resample_measured(z, c, self.voxelizer.grid, W, H)
                 if kf != current:
                     self._depth_cache[kf] = cached
             t.append(t_s)
@@ -331,6 +330,20 @@ class Runner:
             np.array(t, dtype=np.float64), np.array(T).reshape(-1, 4, 4), sensor_K,
             np.array(depth, np.float32) if depth else empty, np.array(conf, np.float32) if conf else empty,
         )
+
+
+def resample_measured(depth: np.ndarray, conf: np.ndarray, grid: GridFit, width: int, height: int
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Depth and confidence resampled to the sensor from the grid pixels that measure (conf > 0):
+    a sensor pixel mostly between unmeasured ones gets depth and confidence 0, so that a sparse
+    (landmark) depth map is not blended with the zeros around it."""
+    measured = (np.asarray(conf) > 0).astype(np.float32)
+    share = resample_to_sensor(measured, grid, width, height)
+    ok = share > 0.5
+    safe = np.where(ok, share, 1.0)
+    z = np.where(ok, resample_to_sensor(np.nan_to_num(depth) * measured, grid, width, height) / safe, 0.0)
+    c = np.where(ok, resample_to_sensor(np.asarray(conf) * measured, grid, width, height) / safe, 0.0)
+    return z.astype(np.float32), c.astype(np.float32)
 
 
 def resample_to_sensor(image: np.ndarray, grid: GridFit, width: int, height: int) -> np.ndarray:

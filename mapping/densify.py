@@ -27,6 +27,7 @@ class DensifyConfig:
     sigma_px: float = 6.0  # kernel width on the depth grid (pixels)
     prior_weight: float = 0.5  # the network's weight at a pixel, against the landmarks' kernel weight
     min_landmarks: int = 5  # fewer: the keyframe's scale cannot be measured
+    min_weight: float = 0.5  # landmarks alone give a pixel depth where their kernel weight reaches this
 
 
 @dataclass(frozen=True)
@@ -53,11 +54,16 @@ def _splat(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray) -> tuple[
 
 def landmark_depth(shape: tuple[int, int], uv: np.ndarray, z: np.ndarray, config: DensifyConfig = DensifyConfig()
                    ) -> CorrectedDepth:
-    """Depth from landmarks alone: each landmark's depth at its pixel, nothing elsewhere."""
+    """Semi-dense depth from landmarks alone: the kernel-weighted (log) depth of the landmarks
+    around each pixel, where their weight passes ``min_weight``; nothing elsewhere."""
     keep = np.isfinite(z) & (z > 0)
-    total, count = _splat(shape, uv[keep], z[keep])
-    depth = np.where(count > 0, total / np.maximum(count, 1), np.nan)
-    return CorrectedDepth(depth, (1.0 + count) * (count > 0), float("nan"), int(keep.sum()))
+    total, count = _splat(shape, uv[keep], np.log(z[keep]))
+    s = config.sigma_px
+    w = gaussian_filter(count, s, mode="constant") * (2 * np.pi * s * s)
+    r = gaussian_filter(total, s, mode="constant") * (2 * np.pi * s * s)
+    ok = w >= config.min_weight
+    depth = np.where(ok, np.exp(r / np.where(ok, w, 1.0)), np.nan)
+    return CorrectedDepth(depth, np.where(ok, 1.0 + w, 0.0), float("nan"), int(keep.sum()))
 
 
 def correct_depth(net_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, config: DensifyConfig = DensifyConfig()
