@@ -81,7 +81,12 @@ class GeometricSource:
         return self.frames(ev, t0, dt)
 
     def observe(self, t_s: float, frame: np.ndarray) -> OdometryResult:
-        """Track the frame and run the odometry: the window's pose in the odometry's world."""
+        """Track the frame and run the odometry: the window's pose in the odometry's world.
+
+        A blank frame (a pause: no events) is not tracked, so the tracks and the last frame survive
+        it and tracking picks up against the same map when events come back."""
+        if not frame.any():
+            return self.odometry.step(t_s, np.zeros(0, np.int64), np.zeros((0, 2)))
         tracks = self.tracker.track(frame)
         result = self.odometry.step(t_s, tracks.ids, tracks.pts)
         if len(result.outliers):
