@@ -7,10 +7,11 @@ moving textured pattern, and an oracle pair model (exact pointmaps of the same s
   (:class:`RoomPairModel`, ``synthetic.pair_outputs``) gives pointmaps of the very surfaces the
   tracks lie on.
 * :func:`tracks` projects points to pixels: the odometry's input (ids = point indices).
-* :func:`window_events` makes the events of one window: every visible point projected at
+* :meth:`EventScene.window` makes the events of one window: every visible point projected at
   ``substeps`` times inside the window, a few events scattered around each projection (what an
   edge of texture gives an event camera), so that an event frame shows blobs that move with the
-  scene.
+  scene; :func:`room_event_scene` is the room sweep the source and loop tests share,
+  :func:`paused_scene` the same sweep with a pause (windows without events).
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ def smooth_trajectory(n: int = 40, span: float = 0.6, yaw_deg: float = 6.0, star
     heading = so3_exp(np.array([0.0, np.radians(heading_deg), 0.0]))
     out = []
     for si in s:
-        eye = np.asarray(start, float) + heading @ np.array([span * si, 0.04 * np.sin(2 * np.pi * si), 0.25 * span * si])
+        step = np.array([span * si, 0.04 * np.sin(2 * np.pi * si), 0.25 * span * si])
+        eye = np.asarray(start, float) + heading @ step
         T = pose(eye, yaw=np.radians(yaw_deg) * np.sin(np.pi * si), pitch=np.radians(2.0) * si)
         T[:3, :3] = heading @ T[:3, :3]
         out.append(T)
@@ -150,7 +152,8 @@ class EventScene:
         for j in range(self.substeps):
             frac = (j + 0.5) / self.substeps
             z, uv = project(self.pose_at(k - 0.5 + frac), self.X, self.K)
-            ok = (z > 0.1) & (uv[:, 0] > -2) & (uv[:, 0] < self.width + 1) & (uv[:, 1] > -2) & (uv[:, 1] < self.height + 1)
+            ok = (z > 0.1) & (uv[:, 0] > -2) & (uv[:, 0] < self.width + 1) & (uv[:, 1] > -2) & \
+                (uv[:, 1] < self.height + 1)
             uv = np.repeat(uv[ok], self.per_point, axis=0)
             uv = np.rint(uv + rng.normal(size=uv.shape) * self.jitter_px).astype(np.int64)
             inside = (uv[:, 0] >= 0) & (uv[:, 0] < self.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.height)
@@ -273,3 +276,14 @@ def room_event_scene(n: int = 40) -> tuple[EventScene, list[EventWindow]]:
         scene = EventScene(room(8000, seed=0), event_camera().K, W, H, room_trajectory(n))
         _EVENT_SCENES[n] = (scene, [scene.window(k) for k in range(n)])
     return _EVENT_SCENES[n]
+
+
+def paused_scene(pause_at: int = 22, pause: int = 4, n: int = 40) -> tuple[EventScene, list[EventWindow], list[int]]:
+    """The room sweep with the camera standing still for ``pause`` windows from ``pause_at``
+    (no events then: those windows are empty)."""
+    T = room_trajectory(n - pause)
+    T = np.concatenate([T[:pause_at], np.repeat(T[pause_at - 1:pause_at], pause, axis=0), T[pause_at:]])
+    W_, H_ = EVENT_SIZE
+    scene = EventScene(room(8000, seed=0), event_camera().K, W_, H_, T)
+    empty = set(range(pause_at, pause_at + pause))
+    return scene, [scene.window(k, empty=k in empty) for k in range(len(T))], sorted(empty)

@@ -366,17 +366,6 @@ def test_geometric_source_tracks_the_event_scene():
     assert uv[:, 0].min() > -1 and uv[:, 0].max() < fs.GRID_SIZE[0] and uv[:, 1].max() < fs.GRID_SIZE[1]
 
 
-def paused_scene(pause_at: int = 22, pause: int = 4):
-    """The room sweep with the camera standing still for ``pause`` windows from ``pause_at``
-    (no events then: those windows are empty)."""
-    T = fs.room_trajectory(N - pause)
-    T = np.concatenate([T[:pause_at], np.repeat(T[pause_at - 1:pause_at], pause, axis=0), T[pause_at:]])
-    W_, H_ = fs.EVENT_SIZE
-    scene = fs.EventScene(fs.room(8000, seed=0), fs.event_camera().K, W_, H_, T)
-    empty = set(range(pause_at, pause_at + pause))
-    return scene, [scene.window(k, empty=k in empty) for k in range(len(T))], sorted(empty)
-
-
 PAUSE_BUG = ("event3r_stream/frontend/geometric.py GeometricSource.observe tracks the all-zero frame of a pause: KLT "
              "fails on it and every track is lost, so when events come back every track is new, the odometry is "
              "LOST and re-initialises (windows placed by rotation alone, a new scale): ATE 5.2% of the path here, "
@@ -388,7 +377,7 @@ def test_a_pause_with_no_events_holds_the_pose():
     events (sparse windows borrow them), then the frames are all zero, the tracker has nothing
     and the odometry HOLDs the last pose exactly; after the pause tracking resumes against the
     same map (the camera did not move: nothing to re-initialise)."""
-    scene, windows, empty = paused_scene()
+    scene, windows, empty = fs.paused_scene()
     results, images, src = run_source(windows)
     statuses = [r.status for r in results]
     before = results[empty[0] - 1]
