@@ -322,7 +322,10 @@ class RunPublisher:
             return self._cv.wait_for(lambda: not self._queue and not self._busy, timeout)
 
     def close(self, state: str = "finished", timeout: float = 5.0) -> None:
-        """Send the final status (``state``), flush, stop the sender, undeclare everything."""
+        """Send the final status (``state``: finished, failed or interrupted), flush, stop the
+        sender, undeclare everything."""
+        if state not in wire.RUN_STATES[1:]:
+            raise ValueError(f"final state {state!r} is not one of {', '.join(wire.RUN_STATES[1:])}")
         if self._closing:
             return
         with self._cv:
@@ -345,7 +348,10 @@ class RunPublisher:
         return self
 
     def __exit__(self, exc_type: type | None, *_: object) -> None:
-        self.close("finished" if exc_type is None else "failed")
+        if exc_type is None:
+            self.close("finished")
+        else:
+            self.close("interrupted" if issubclass(exc_type, KeyboardInterrupt) else "failed")
 
     # -- internals
 

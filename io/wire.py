@@ -122,7 +122,9 @@ class Trajectory:
     rows: np.ndarray
 
 
-RUN_STATES = ("running", "finished", "failed")
+RUN_STATES = ("running", "finished", "failed", "interrupted")
+"""STATUS ``state`` values by their number; "interrupted" (3): the run stopped on Ctrl-C or
+SIGTERM, its outputs cover what it processed (added to version 1 as docs/wire.md allows)."""
 
 
 @dataclass(frozen=True)

@@ -222,6 +222,33 @@ def test_heartbeat_and_liveliness_show_the_run_state(hub, client):
         assert listener.status.state == "finished" and listener.status.windows == 9
 
 
+@pytest.mark.parametrize("state", ["interrupted", "failed"])
+def test_final_status_tells_how_the_run_ended(hub, client, state):
+    with RunListener(client, "end") as listener:
+        pub = RunPublisher(hub, "end", heartbeat_s=0.05)
+        pub.status(windows=4)
+        assert wait_until(lambda: listener.alive and listener.status is not None)
+        pub.close(state)
+        assert wait_until(lambda: listener.finished and not listener.alive)
+        assert listener.status.state == state and listener.status.windows == 4
+        assert listener.counts["malformed"] == 0
+    pub = RunPublisher(hub, "end2")
+    with pytest.raises(ValueError, match=r"final state 'running' is not one of finished, failed, interrupted"):
+        pub.close("running")
+    pub.close()
+
+
+def test_publisher_left_by_an_exception_says_interrupted_or_failed(hub, client):
+    with RunListener(client, "exc") as listener:
+        for exc, state in ((KeyboardInterrupt, "interrupted"), (RuntimeError, "failed")):
+            with pytest.raises(exc), RunPublisher(hub, "exc", heartbeat_s=0.05) as pub:
+                pub.status(windows=1)
+                assert wait_until(lambda: listener.status is not None and listener.alive)
+                raise exc
+            assert wait_until(lambda: listener.status.state == state), state
+            listener.status = None
+
+
 def test_failing_provider_answers_an_error_not_a_crash(hub, client, caplog):
     pub = RunPublisher(hub, "bad")
 

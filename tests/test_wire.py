@@ -121,6 +121,17 @@ def test_layout_is_the_documented_one():
     data = wire.encode(wire.Status(seq=4, state="failed", events=8, stream_s=2.0, extra={"a": 1}))
     assert struct.unpack_from("<QII6Q5d", data, 16)[:4] == (4, 2, 8, 8)
     assert struct.unpack_from("<d", data, 80) == (2.0,) and data[120:] == b'{"a": 1}'
+    data = wire.encode(wire.Status(seq=5, state="interrupted", windows=3))
+    assert struct.unpack_from("<QII6Q", data, 16)[:5] == (5, 3, 0, 0, 3)
+
+
+def test_interrupted_state_round_trips_and_an_unknown_state_is_rejected():
+    status = wire.decode(wire.encode(wire.Status(seq=2, state="interrupted", windows=7)))
+    assert status.state == "interrupted" and status.windows == 7
+    data = bytearray(wire.encode(status))
+    struct.pack_into("<I", data, 24, 4)
+    with pytest.raises(InputError, match=r"byte 24: STATUS: unknown run state 4"):
+        wire.decode(bytes(data), source="event3r/x/status")
 
 
 @pytest.mark.parametrize(
@@ -195,7 +206,7 @@ def test_bad_values_are_rejected():
 
 
 def test_encoder_rejects_wrong_values():
-    with pytest.raises(ValueError, match=r"status state 'paused' is not one of running, finished, failed"):
+    with pytest.raises(ValueError, match=r"status state 'paused' is not one of running, finished, failed, interrupted"):
         wire.Status.from_dict({"state": "paused"})
     with pytest.raises(ValueError, match=r"T_wc has shape \(3, 3\), expected \(4, 4\)"):
         wire.encode(wire.Pose(1, 0.0, np.eye(3)))
