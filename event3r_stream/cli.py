@@ -16,7 +16,7 @@ from . import __version__, commands, interrupts
 from .errors import InputError
 
 EXIT_BAD_INPUT = 2
-EXIT_INTERRUPTED = 130
+EXIT_INTERRUPTED = 130  # SIGINT; SIGTERM gives 143 (interrupts.exit_code)
 
 
 def command_names() -> list[str]:
@@ -49,21 +49,40 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the process exit code.
 
-    SIGTERM is treated like Ctrl-C, so that every command flushes its outputs before it exits.
+    SIGTERM is treated like Ctrl-C, so that every command flushes its outputs before it exits; an
+    interrupted command prints one line and exits with 128 + the signal (130 for SIGINT, 143 for
+    SIGTERM), a second signal while it winds down exits at once (:mod:`event3r_stream.interrupts`).
+    Called as the program (``argv`` None), a signal after the command returned also exits at once.
     """
+    as_program = argv is None
     argv = sys.argv[1:] if argv is None else argv
     chosen = next((a for a in argv if not a.startswith("-")), None)
-    parser = build_parser(chosen if chosen in command_names() else None)
-    args = parser.parse_args(argv)
+    chosen = chosen if chosen in command_names() else None
+    name = f"event3r-stream {chosen}" if chosen else "event3r-stream"
+    code = None
     try:
-        with interrupts.handled():
-            return int(args._run(args) or 0)
-    except InputError as exc:
-        print(f"event3r-stream {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print(f"event3r-stream {args.command}: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        with interrupts.handled(name=name):  # from the start: the command's imports take a while
+            try:
+                with interrupts.deferred():  # a KeyboardInterrupt in an extension's init is an ImportError
+                    args = build_parser(chosen).parse_args(argv)
+                code = int(args._run(args) or 0)
+            except InputError as exc:
+                print(f"{name}: error: {exc}", file=sys.stderr)
+                code = EXIT_BAD_INPUT
+            except Exception:
+                if not interrupts.requested():
+                    raise
+                # an error while the command wound down (a library that turned the
+                # KeyboardInterrupt into its own error): the signal is the cause
+                print(f"{name}: interrupted", file=sys.stderr)
+                code = interrupts.exit_code()
+            except KeyboardInterrupt:
+                print(f"{name}: interrupted", file=sys.stderr)
+                code = interrupts.exit_code()
+    finally:
+        if as_program:  # a signal during the interpreter's shutdown: no traceback, no second line
+            interrupts.exit_at_once_on_signal(name, quiet=code not in (None, 0))
+    return code
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ calls take the cores from torch's threads (measured: 113 -> 59 ms per tracked wi
 from __future__ import annotations
 
 import collections
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -195,14 +196,16 @@ class Runner:
             self.interrupted = True
             raise
         finally:
-            blas.restore_original_limits()
-            self.stop.set()
-            summary = self.flush()
-            if self.publisher is not None:
-                self._publish_delta()  # the map's last changes (deltas go out every delta_every windows)
-                self.publisher.close("interrupted" if self.interrupted else "finished")
-            if self.viewer is not None:
-                self.viewer.close()
+            with interrupts.deferred():  # a second Ctrl-C exits once the files and the final status are out
+                blas.restore_original_limits()
+                self.stop.set()
+                summary = self.flush()
+                if self.publisher is not None:
+                    self._publish_delta()  # the map's last changes (deltas go out every delta_every windows)
+                    failed = sys.exc_info()[0] is not None
+                    self.publisher.close("interrupted" if self.interrupted else "failed" if failed else "finished")
+                if self.viewer is not None:
+                    self.viewer.close()
         return summary
 
     # --- per window ------------------------------------------------------------------------

@@ -118,7 +118,8 @@ def test_sigterm_mid_run_leaves_valid_outputs(sequence, checkpoint, tmp_path):
     assert wait_until(lambda: some_windows() or proc.poll() is not None, timeout=90, step=0.05)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    assert proc.returncode == 143, err  # 128 + SIGTERM, as shells expect
+    assert err.strip() == "event3r-stream run: interrupted"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] and 2 <= summary["windows"] < 15
     assert len(outputs.read_trajectory(out / "trajectory.tum")) == summary["windows"]
