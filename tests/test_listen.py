@@ -90,9 +90,30 @@ def test_interrupted_listen_leaves_valid_files(tmp_path, hub, endpoint, sig):
     finally:
         proc.kill()
         run.pub.close()
-    assert proc.returncode == 0, stderr
+    assert proc.returncode == 128 + sig, stderr  # 130 for SIGINT, 143 for SIGTERM, as shells expect
+    assert stderr.strip() == "event3r-stream listen: interrupted"  # the progress bar is off without a terminal
     assert "stopping" in stdout and "(8 poses)" in stdout
     run.assert_files(out)
+
+
+def test_listen_reports_an_interrupted_run_and_keeps_its_files(tmp_path, hub, endpoint, capsys):
+    run = Run(hub, "cut")
+    out = tmp_path / "out"
+    result = {}
+    argv = ["listen", "--run", "cut", "--out", str(out), "--zenoh-connect", endpoint, "--until-finished"]
+    listener = threading.Thread(target=lambda: result.setdefault("rc", cli.main(argv)))
+    listener.start()
+    assert wait_until(lambda: run.pub.has_subscribers)
+    time.sleep(0.3)
+    run.step(6)
+    run.pub.status(windows=6)
+    assert run.pub.flush()
+    time.sleep(0.3)
+    run.pub.close("interrupted")  # what a run stopped by Ctrl-C or SIGTERM sends last
+    listener.join(20)
+    assert result["rc"] == 0  # listen itself was not interrupted
+    run.assert_files(out)
+    assert "run 'cut' ended: interrupted (6 windows)" in capsys.readouterr().out
 
 
 def _recording(tmp_path, n: int = 6000, span_us: int = 300_000):

@@ -2,10 +2,12 @@
 
 Joins late by querying ``event3r/<run>/map`` and ``/trajectory``, then follows the map deltas
 and poses; writes ``DIR/map.ply`` and ``DIR/trajectory.tum`` atomically every ``--save-every``
-seconds and once more on exit (Ctrl-C, SIGTERM, ``--duration``, ``--until-finished``).
+seconds and once more on exit (Ctrl-C, SIGTERM, ``--duration``, ``--until-finished``); tells how
+the run ended (its last status: finished, failed or interrupted) when it said so.
 Ctrl-C and SIGTERM only set a flag that the follow loop polls (:mod:`event3r_stream.interrupts`):
 an exception raised at an arbitrary point could leave the listener's lock held and hang the final
-save.
+save. An interrupted ``listen`` still saves, then exits like every command (130 for SIGINT, 143
+for SIGTERM); a second signal exits at once, after a save under way.
 """
 
 from __future__ import annotations
@@ -58,20 +60,25 @@ def _listen(args: argparse.Namespace) -> int:
             print("stopping")
     finally:
         listener.wait_idle(2.0)
-        saver.save()
+        with interrupts.deferred():
+            saver.save()
         st = listener.stats()
+        status = listener.status
         listener.close()
         session.close()
     print(f"wrote {saver.map_path} ({st['map_points']} points, map version {st['map_version']}) and "
           f"{saver.trajectory_path} ({st['trajectory']} poses); received {st['poses']} poses, "
           f"{st['keyframes']} keyframes, {st['deltas']} map deltas; {st['map_gaps']} map gaps "
           f"({st['map_fetches']} map fetches), {st['malformed']} malformed payloads skipped")
+    if status is not None and status.state != "running":
+        print(f"run {args.run!r} ended: {status.state} ({status.windows} windows)")
+    interrupts.check()  # interrupted: exit as such, now that the files are saved
     return 0
 
 
 def _follow(args: argparse.Namespace, listener: RunListener, saver: _Saver, started: float) -> None:
     last_save = time.monotonic()
-    with tqdm(desc=f"listen {args.run}", unit=" poses", dynamic_ncols=True) as bar:
+    with tqdm(desc=f"listen {args.run}", unit=" poses", dynamic_ncols=True, disable=None) as bar:
         while not interrupts.wait(0.2):
             st = listener.stats()
             bar.update(st["poses"] - bar.n)

@@ -67,7 +67,7 @@ def _replay(
     dt_us = int(round(args.packet_ms * 1000))
     start = time.monotonic()
     packets = events = 0
-    with tqdm(total=round((t_last - t_first) / 1e6, 3), desc="publish-events", unit=" s") as bar:
+    with tqdm(total=round((t_last - t_first) / 1e6, 3), desc="publish-events", unit=" s", disable=None) as bar:
         for window_end, packet in packets_of(chunks, t_first, dt_us, args.max_packet_events):
             if args.speed > 0:
                 delay = start + (window_end - t_first) / 1e6 / args.speed - time.monotonic()
