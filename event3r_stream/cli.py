@@ -59,30 +59,41 @@ def main(argv: list[str] | None = None) -> int:
     chosen = next((a for a in argv if not a.startswith("-")), None)
     chosen = chosen if chosen in command_names() else None
     name = f"event3r-stream {chosen}" if chosen else "event3r-stream"
-    code = None
-    try:
-        with interrupts.handled(name=name):  # from the start: the command's imports take a while
-            try:
-                with interrupts.deferred():  # a KeyboardInterrupt in an extension's init is an ImportError
-                    args = build_parser(chosen).parse_args(argv)
-                code = int(args._run(args) or 0)
-            except InputError as exc:
-                print(f"{name}: error: {exc}", file=sys.stderr)
-                code = EXIT_BAD_INPUT
-            except Exception:
-                if not interrupts.requested():
-                    raise
-                # an error while the command wound down (a library that turned the
-                # KeyboardInterrupt into its own error): the signal is the cause
-                print(f"{name}: interrupted", file=sys.stderr)
-                code = interrupts.exit_code()
-            except KeyboardInterrupt:
-                print(f"{name}: interrupted", file=sys.stderr)
-                code = interrupts.exit_code()
-    finally:
-        if as_program:  # a signal during the interpreter's shutdown: no traceback, no second line
-            interrupts.exit_at_once_on_signal(name, quiet=code not in (None, 0))
+    # from the start (the command's imports take a while) to the end: run as the program, a
+    # signal after the command returned (interpreter shutdown) exits at once, without traceback
+    with interrupts.handled(name=name, then_exit=as_program):
+        code = _run(chosen, argv, name)
+    if as_program and interrupts.requested():
+        # the command has written and closed everything; the interpreter's shutdown would only
+        # risk an abort ("terminate called without an active exception": a C++ library's static
+        # destructors while a worker thread, torch in the runner's encoder, is still inside it)
+        interrupts.exit_now(code)
     return code
+
+
+def _run(chosen: str | None, argv: list[str], name: str) -> int:
+    try:
+        with interrupts.deferred():  # a KeyboardInterrupt in an extension's init is an ImportError
+            args = build_parser(chosen).parse_args(argv)
+        return int(args._run(args) or 0)
+    except InputError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        interrupts.said_last_line()
+        return EXIT_BAD_INPUT
+    except Exception:
+        if not interrupts.requested():
+            raise
+        # an error while the command wound down (a library that turned the KeyboardInterrupt into
+        # its own error): the signal is the cause
+        return _interrupted(name)
+    except KeyboardInterrupt:
+        return _interrupted(name)
+
+
+def _interrupted(name: str) -> int:
+    print(f"{name}: interrupted", file=sys.stderr)
+    interrupts.said_last_line()
+    return interrupts.exit_code()
 
 
 if __name__ == "__main__":

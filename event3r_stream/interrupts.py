@@ -65,14 +65,25 @@ def _on_signal(signum: int, _frame: Any = None) -> None:
 
 def _exit_now(signum: int) -> None:
     """Exit at once with 128 + ``signum``: no cleanup, no traceback, one line on stderr."""
-    try:
-        sys.stdout.flush()
-    except Exception:  # noqa: BLE001 - a write in progress (reentrant call): lose the buffer
-        pass
     if not _state.quiet:
         again = " again" if _state.count > 1 else ""
+        _flush()
         os.write(2, f"{_state.name}: interrupted{again}, exiting at once\n".encode())
-    os._exit(128 + signum)
+    exit_now(128 + signum)
+
+
+def _flush() -> None:
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # noqa: BLE001 - a write in progress (reentrant call): lose the buffer
+            pass
+
+
+def exit_now(code: int) -> None:
+    """End the process with ``code`` now: stdout and stderr flushed, no interpreter shutdown."""
+    _flush()
+    os._exit(code)
 
 
 def _exit_on_signal(signum: int, _frame: Any = None) -> None:
@@ -108,12 +119,15 @@ def signal_name() -> str | None:
 
 
 @contextmanager
-def handled(raise_interrupt: bool = True, name: str | None = None) -> Iterator[None]:
+def handled(raise_interrupt: bool = True, name: str | None = None, then_exit: bool = False) -> Iterator[None]:
     """While the block runs, SIGINT and SIGTERM set the flag and (by default) raise
-    KeyboardInterrupt, a second one exits at once; the previous handlers come back after it.
-    ``name`` names the command in the hard exit's line. Blocks nest (the inner one may ask for the
-    flag alone); the outermost starts with the flag clear. Main thread only: elsewhere (commands
-    run in-process by a test thread) the block runs with the handlers as they are."""
+    KeyboardInterrupt, a second one exits at once; the previous handlers come back after it, or
+    with ``then_exit`` (the program ends after the block: the interpreter's shutdown, threads
+    joining, extension modules tearing down) handlers that exit at once (128 + the signal, one
+    line on stderr unless :func:`said_last_line`), with no moment between the two where a signal
+    would give a traceback. ``name`` names the command in the hard exit's line. Blocks nest (the inner one may
+    ask for the flag alone); the outermost starts with the flag clear. Main thread only: elsewhere
+    (commands run in-process by a test thread) the block runs with the handlers as they are."""
     s = _state
     if threading.current_thread() is not threading.main_thread():
         if s.depth == 0:
@@ -125,7 +139,7 @@ def handled(raise_interrupt: bool = True, name: str | None = None) -> Iterator[N
     if s.depth == 0:
         _requested.clear()
         s.signum = s.last = None
-        s.count, s.deferring, s.pending = 0, 0, False
+        s.count, s.deferring, s.pending, s.quiet = 0, 0, False, False
         sys.unraisablehook = _quiet_interrupts(hook)
     s.raise_interrupt = raise_interrupt
     s.name = name or s.name
@@ -135,9 +149,11 @@ def handled(raise_interrupt: bool = True, name: str | None = None) -> Iterator[N
         yield
     finally:
         for sig, h in zip(_SIGNALS, previous):
-            signal.signal(sig, h)
+            signal.signal(sig, _exit_on_signal if then_exit else h)
         s.depth -= 1
-        s.raise_interrupt, s.name = saved
+        s.raise_interrupt = saved[0]
+        if not then_exit:
+            s.name = saved[1]
         sys.unraisablehook = hook
 
 
@@ -171,12 +187,7 @@ def deferred() -> Iterator[None]:
                 raise KeyboardInterrupt
 
 
-def exit_at_once_on_signal(name: str | None = None, quiet: bool = False) -> None:
-    """From now on SIGINT and SIGTERM exit at once (128 + the signal, no traceback, one line on
-    stderr unless ``quiet``): for the end of a program, after its command returned (interpreter
-    shutdown: threads joining, extension modules tearing down)."""
-    if threading.current_thread() is threading.main_thread():
-        _state.name = name or _state.name
-        _state.quiet = quiet
-        for sig in _SIGNALS:
-            signal.signal(sig, _exit_on_signal)
+def said_last_line() -> None:
+    """The command has printed its last line (interrupted, an error): a hard exit adds none."""
+    _state.quiet = True
+

@@ -202,6 +202,8 @@ class Runner:
                 summary = self.flush()
                 if self.publisher is not None:
                     self._publish_delta()  # the map's last changes (deltas go out every delta_every windows)
+                    # the counts of the files (a signal may have come between a window's pose and its status)
+                    self.publisher.status(self.counts(recent=STATUS_WINDOWS))
                     failed = sys.exc_info()[0] is not None
                     self.publisher.close("interrupted" if self.interrupted else "failed" if failed else "finished")
                 if self.viewer is not None:
