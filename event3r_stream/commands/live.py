@@ -6,10 +6,11 @@ from __future__ import annotations
 import argparse
 import time
 
+from .. import interrupts
 from ..camera import Camera
 from ..errors import InputError
 from ..io import open_recording
-from ..io.transport import EventSubscriber, open_session, session_config
+from ..io.transport import EventSubscriber, open_session, run_publisher, session_config
 from ._pipeline import add_pipeline_arguments, execute, load_model, pipeline_config, warm_up
 
 HELP = "reconstruct live events from zenoh (event3r/<run>/events, or --events-key)"
@@ -27,13 +28,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     args.zenoh = True  # the input comes over zenoh; results go out on the same session
     cfg = pipeline_config(args)
-    predictor = load_model(cfg)  # before the events come: loading it after would start the run behind them
-    warm_up(cfg, predictor)
-    session = open_session(session_config(args))
+    session = open_session(session_config(args))  # first: listeners join while the model loads
     try:
-        sub = EventSubscriber(session, args.run, key=args.events_key)
-        first = _first_packet(sub, args.wait)
-        camera = _camera(args.calibration, first.sensor_size)
+        try:
+            print("loading the model and warming up the pipeline", flush=True)
+            predictor = load_model(cfg)  # before the events come: loading it after would start the run behind them
+            warm_up(cfg, predictor)
+            sub = EventSubscriber(session, args.run, key=args.events_key)
+            first = _first_packet(sub, args.wait)
+            camera = _camera(args.calibration, first.sensor_size)
+        except BaseException as exc:  # an import cut by Ctrl-C may end in an ImportError: the flag tells
+            interrupted = isinstance(exc, KeyboardInterrupt) or interrupts.requested()
+            _final_status(session, args, "interrupted" if interrupted else "failed")
+            raise
 
         def chunks():
             yield first
@@ -49,8 +56,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _final_status(session, args: argparse.Namespace, state: str) -> None:
+    """Stopped before the run began (no window processed, no files written): listeners still
+    learn how it ended."""
+    with interrupts.deferred():
+        run_publisher(session, args).close(state)
+
+
 def _first_packet(sub: EventSubscriber, wait_s: float):
-    print(f"waiting for events on {sub.key}")
+    print(f"waiting for events on {sub.key}", flush=True)
     deadline = time.monotonic() + wait_s if wait_s > 0 else None
     while True:
         events = sub.get(0.5)
