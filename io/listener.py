@@ -159,7 +159,8 @@ class RunListener:
 
     @property
     def finished(self) -> bool:
-        """The run said it finished, or its liveliness token went away after it was seen."""
+        """The run said it ended (its status: finished, failed or interrupted), or its liveliness
+        token went away after it was seen."""
         st = self.status
         return (st is not None and st.state != "running") or (self.seen_alive and not self.alive)
 

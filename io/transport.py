@@ -46,6 +46,9 @@ log = logging.getLogger(__name__)
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 DEFAULT_RUN = "default"
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
+"""How often a session retries an endpoint nobody listens on yet: at most every second (zenoh's
+own default backs off to 4 s, so a listener started before a short run could miss all of it)."""
 ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(wire.SCHEMA)
 HUB, CLIENT = "hub", "client"
 """Session roles: a hub (run/live/demo) listens on the default endpoint, a client connects to it."""
@@ -113,8 +116,9 @@ def zenoh_config(
 
     Without a ``config_file``: peer mode, multicast scouting off, and with no endpoints given a
     ``hub`` listens on ``tcp/127.0.0.1:7447`` while a ``client`` connects to it (and listens on
-    a free loopback port only). A ``config_file`` (zenoh JSON5) is taken as the whole
-    configuration instead.
+    a free loopback port only), retrying an endpoint not up yet every second at most
+    (:data:`CONNECT_RETRY`). A ``config_file`` (zenoh JSON5) is taken as the whole configuration
+    instead.
     """
     if config_file is not None:
         path = Path(config_file)
@@ -128,6 +132,7 @@ def zenoh_config(
         conf = zenoh.Config()
         _insert(conf, "mode", "peer", "--zenoh-mode")
         _insert(conf, "scouting/multicast/enabled", False, "scouting")
+        _insert(conf, "connect/retry", CONNECT_RETRY, "connect retry")
         if not listen and not connect:
             listen, connect = ([DEFAULT_ENDPOINT], []) if role == HUB else ([], [DEFAULT_ENDPOINT])
         # zenoh's own default would listen on every interface

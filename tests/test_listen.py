@@ -15,7 +15,7 @@ from event3r_stream.commands.publish_events import packets_of
 from event3r_stream.events import Events
 from event3r_stream.io import outputs
 from event3r_stream.io.project_h5 import write_project_h5
-from event3r_stream.io.transport import EventSubscriber, RunPublisher
+from event3r_stream.io.transport import EventSubscriber, RunPublisher, open_session, zenoh_config
 from event3r_stream.poses import tum_rows
 from zenoh_loopback import MapStore, endpoint, hub, publish_changes, wait_until  # noqa: F401
 
@@ -96,14 +96,16 @@ def test_interrupted_listen_leaves_valid_files(tmp_path, hub, endpoint, sig):
     run.assert_files(out)
 
 
-def test_listen_reports_an_interrupted_run_and_keeps_its_files(tmp_path, hub, endpoint, capsys):
-    run = Run(hub, "cut")
+def test_listen_started_before_the_run_reports_its_interrupted_end_and_keeps_its_files(tmp_path, endpoint, capsys):
     out = tmp_path / "out"
     result = {}
     argv = ["listen", "--run", "cut", "--out", str(out), "--zenoh-connect", endpoint, "--until-finished"]
     listener = threading.Thread(target=lambda: result.setdefault("rc", cli.main(argv)))
     listener.start()
-    assert wait_until(lambda: run.pub.has_subscribers)
+    time.sleep(1.5)  # nobody listens there yet: listen retries (every second at most)
+    session = open_session(zenoh_config(listen=[endpoint]))
+    run = Run(session, "cut")
+    assert wait_until(lambda: run.pub.has_subscribers, timeout=5)
     time.sleep(0.3)
     run.step(6)
     run.pub.status(windows=6)
@@ -111,6 +113,7 @@ def test_listen_reports_an_interrupted_run_and_keeps_its_files(tmp_path, hub, en
     time.sleep(0.3)
     run.pub.close("interrupted")  # what a run stopped by Ctrl-C or SIGTERM sends last
     listener.join(20)
+    session.close()
     assert result["rc"] == 0  # listen itself was not interrupted
     run.assert_files(out)
     assert "run 'cut' ended: interrupted (6 windows)" in capsys.readouterr().out

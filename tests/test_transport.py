@@ -1,6 +1,7 @@
 """The zenoh transport on real loopback sessions: late joining, resuming, not blocking, bad packets."""
 
 import argparse
+import json
 import socket
 import threading
 import time
@@ -46,6 +47,7 @@ def test_default_sessions_are_loopback_peers_without_scouting():
     client_conf = transport.zenoh_config(role=transport.CLIENT)
     assert client_conf.get_json("connect/endpoints") == '["tcp/127.0.0.1:7447"]'
     assert client_conf.get_json("listen/endpoints") == '["tcp/127.0.0.1:0"]'
+    assert json.loads(client_conf.get_json("connect/retry"))["period_max_ms"] == 1000  # joins a run within 1 s
 
 
 def test_flags_choose_endpoints_and_config_file(tmp_path):
