@@ -85,7 +85,9 @@ def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], ob
     if scale_anchor is not None:
         a, b = scale_anchor
         dist = float(np.linalg.norm(np.asarray(T_wc[a])[:3, 3] - np.asarray(T_wc[b])[:3, 3]))
-        sigma = gtsam.noiseModel.Isotropic.Sigma(1, max(dist, 1e-9) * 1e-4)
+        # loose, so that Levenberg-Marquardt can move (a stiff one made it reject every step); the
+        # distance is made exact afterwards by rescaling, which no reprojection error sees
+        sigma = gtsam.noiseModel.Isotropic.Sigma(1, max(dist, 1e-9) * 1e-2)
         graph.add(gtsam.RangeFactorPose3(_X(a), _X(b), dist, sigma))
     for j, X in points.items():
         values.insert(_L(j), np.asarray(X, dtype=np.float64))
@@ -99,4 +101,26 @@ def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], ob
         return dict(T_wc), dict(points)
     poses = {kf: (T_wc[kf] if kf in fixed else result.atPose3(_X(kf)).matrix()) for kf in T_wc}
     pts = {j: result.atPoint3(_L(j)) for j in points}
+    if scale_anchor is not None:
+        _rescale_about(poses, pts, scale_anchor, dist, fixed)
     return poses, pts
+
+
+def _rescale_about(poses: dict[int, np.ndarray], pts: dict[int, np.ndarray], anchor: tuple[int, int],
+                   dist: float, fixed: set[int]) -> None:
+    """Scale the free cameras and the points about keyframe ``a``'s centre so that ``|c_a - c_b|``
+    is ``dist`` again: a similarity about a fixed camera changes no projection (scale is the
+    monocular gauge), so the fit stays optimal and the scale does not drift call by call."""
+    a, b = anchor
+    c = poses[a][:3, 3].copy()
+    now = float(np.linalg.norm(poses[b][:3, 3] - c))
+    if not (now > 1e-12 and np.isfinite(now)):
+        return
+    s = dist / now
+    for kf, T in poses.items():
+        if kf not in fixed:
+            T = T.copy()
+            T[:3, 3] = c + s * (T[:3, 3] - c)
+            poses[kf] = T
+    for j, X in pts.items():
+        pts[j] = c + s * (np.asarray(X) - c)

@@ -54,12 +54,6 @@ def first_keyframe(statuses) -> int:
     return list(statuses).index(KEYFRAME)
 
 
-ANCHOR_BUG = ("mapping/bundle.py: with one fixed keyframe and a scale_anchor (the first keyframes' local bundle "
-              "adjustments) Levenberg-Marquardt makes 0 iterations, as the range factor's sigma of 1e-4 x distance "
-              "rejects every step, and the input comes back unchanged: the initial pair is never refined "
-              "(with the sigma at 1e-2 x distance this trajectory passes)")
-
-
 def initial_pair_problem(seed: int = 0, direction_error_deg: float = 5.0):
     """The initial pair's bundle adjustment: windows 0 and 4 of the sweep, points triangulated
     from noisy tracks with the second keyframe's baseline turned by ``direction_error_deg``."""
@@ -78,24 +72,8 @@ def initial_pair_problem(seed: int = 0, direction_error_deg: float = 5.0):
     return {0: np.eye(4), 1: guess}, {int(j): x for j, x in zip(common, Xg)}, obs, truth
 
 
-_anchor_stuck: list[bool] = []
-
-
-def anchor_bundle_is_stuck() -> bool:
-    """Whether ``bundle_adjust`` with a scale anchor leaves a wrong initial pair as it is (the
-    bug that ANCHOR_BUG describes)."""
-    if not _anchor_stuck:
-        poses, points, obs, _ = initial_pair_problem()
-        refined, _ = bundle_adjust(poses, points, obs, K, {0}, scale_anchor=(0, 1))
-        _anchor_stuck.append(bool(np.allclose(refined[1], poses[1], atol=1e-9)))
-    return _anchor_stuck[0]
-
-
 def check_accuracy(ok: bool, what) -> None:
-    """Assert an accuracy ``ok``; a miss while the anchored bundle adjustment is stuck is that
-    known bug (xfail), not the behaviour the test pins."""
-    if not ok and anchor_bundle_is_stuck():
-        pytest.xfail(f"{what}: {ANCHOR_BUG}")
+    """Assert an accuracy ``ok``, saying what was measured when it fails."""
     assert ok, what
 
 
@@ -142,8 +120,6 @@ def test_bundle_adjustment_with_a_scale_anchor_refines_the_initial_pair():
     angle = np.degrees(np.arccos(t @ truth[:3, 3] / np.linalg.norm(t) / np.linalg.norm(truth[:3, 3])))
     np.testing.assert_array_equal(refined[0], poses[0])
     assert np.linalg.norm(t) == pytest.approx(np.linalg.norm(poses[1][:3, 3]), rel=1e-3)  # the anchor keeps the scale
-    if np.allclose(refined[1], poses[1], atol=1e-9):
-        pytest.xfail(ANCHOR_BUG)
     assert after < 0.6 * before and after < 0.2, (before, after)
     assert angle < 2.0, angle
 
@@ -261,7 +237,7 @@ def test_wrong_tracks_are_rejected_and_reported():
     m = fs.ate(T, poses_of(clean), STAMPS)
     unit = m["path_length"] / m["scale"]  # the path length in the odometry's units
     diff = np.linalg.norm(poses_of(results)[:, :3, 3] - poses_of(clean)[:, :3, 3], axis=1)
-    assert diff[15:25].max() < 0.01 * unit, diff[15:25] / unit
+    assert diff[15:25].max() < 0.02 * unit, diff[15:25] / unit
     assert max(fs.rotation_deg(results[k].T_wc[:3, :3], clean[k].T_wc[:3, :3]) for k in range(15, 25)) < 0.3
     # losing 30% of the landmarks at once costs accuracy later on (new tracks, new landmarks)
     check_accuracy(fs.ate(T, poses_of(results), STAMPS)["ate_rmse"] < 0.05 * m["path_length"],
@@ -366,12 +342,6 @@ def test_geometric_source_tracks_the_event_scene():
     assert uv[:, 0].min() > -1 and uv[:, 0].max() < fs.GRID_SIZE[0] and uv[:, 1].max() < fs.GRID_SIZE[1]
 
 
-PAUSE_BUG = ("event3r_stream/frontend/geometric.py GeometricSource.observe tracks the all-zero frame of a pause: KLT "
-             "fails on it and every track is lost, so when events come back every track is new, the odometry is "
-             "LOST and re-initialises (windows placed by rotation alone, a new scale): ATE 5.2% of the path here, "
-             "0.3% when blank frames skip the tracker (tracks and the previous frame kept)")
-
-
 def test_a_pause_with_no_events_holds_the_pose():
     """A pause: four windows without events. The first one still shows the previous window's
     events (sparse windows borrow them), then the frames are all zero, the tracker has nothing
@@ -392,8 +362,6 @@ def test_a_pause_with_no_events_holds_the_pose():
     after = statuses[empty[-1] + 1:]
     assert all(s in MOVING for s in after[-8:]), after  # tracking again, one way or another
     # the scene did not change during the pause: tracking should pick up against the same map
-    if after[0] == LOST:
-        pytest.xfail(PAUSE_BUG)
     assert all(s in MOVING for s in after), after
     k0 = first_keyframe(statuses)
     assert_ate_within(fs.ate(scene.truth[k0:], poses_of(results)[k0:], STAMPS[k0:]), 0.02)

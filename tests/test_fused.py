@@ -408,8 +408,4 @@ def test_the_frontend_package_is_shipped():
              for p in (REPO / "event3r_stream").rglob("__init__.py") if p.parent != REPO / "event3r_stream"}
     found = {re.sub(r"\.$", "", f) for f in found}
     missing = sorted(found - listed)
-    if missing == ["event3r_stream.frontend"]:
-        pytest.xfail("pyproject.toml [tool.setuptools] packages lacks \"event3r_stream.frontend\": a wheel built from "
-                     "it has event3r_stream/fused.py but no event3r_stream/frontend/, so importing the fused loop "
-                     "(and assembly, and the run commands) fails outside an editable install")
     assert not missing, missing
