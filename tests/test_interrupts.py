@@ -118,9 +118,6 @@ def test_a_signal_after_the_command_returned_exits_at_once(tmp_path):
 
 WARM_UP_LINE = "loading the model and warming up the pipeline"
 FAST_RETRY = json.dumps({"period_init_ms": 20, "period_max_ms": 50, "period_increase_factor": 1.5})
-LISTENER_BLIND_IN_WARM_UP = (
-    "run and demo open their zenoh session only after the warm-up (_pipeline.run_recording), so a "
-    "run stopped during it cannot tell anyone; live opens it first")
 
 
 class Scenario:
@@ -167,9 +164,9 @@ class Scenario:
         proc = self._start(self.argv)
         assert self._wait(lambda: WARM_UP_LINE in self.stdout_text, 120), "no warm-up line"
         if self.moment == "warmup":
-            if self.command == "live":  # its session is open: let the listener join first
-                assert self._wait(lambda: list(self.session.info.peers_zid()), 10)
-                time.sleep(0.1)
+            # the session is open before the warm-up line: let the listener join first
+            assert self._wait(lambda: list(self.session.info.peers_zid()), 10)
+            time.sleep(0.1)
             proc.send_signal(self.sig)
         else:
             if self.command == "live":
@@ -217,8 +214,8 @@ class Scenario:
 
     # -- checking
 
-    def check(self) -> bool:
-        """Assert everything; False when the listener heard nothing (the run could not tell it)."""
+    def check(self) -> None:
+        """Assert everything: exit status, one stderr line, the outputs and the final status heard."""
         if self.error is not None:
             raise AssertionError(f"{self.name}: {self.error!r}\nstdout:\n{self.stdout_text}\nstderr:\n{self.stderr}")
         proc = self.procs[0]
@@ -240,15 +237,11 @@ class Scenario:
             assert len(outputs.read_trajectory(self.out / outputs.TRAJECTORY)) == summary["windows"]
             assert len(outputs.read_keyframes(self.out / outputs.KEYFRAMES).t) == summary["keyframes"]
             outputs.read_map(self.out / outputs.MAP)
-        heard = wait_until(lambda: self.listener.status is not None and self.listener.status.state != "running",
-                           5 if self.command == "live" or self.moment != "warmup" else 0.5)
-        if not heard and self.moment == "warmup" and self.command != "live":
-            return False
+        heard = wait_until(lambda: self.listener.status is not None and self.listener.status.state != "running", 5)
         assert heard, f"{self.name}: no final status"
         assert self.listener.status.state == "interrupted", self.name
         if self.moment != "warmup":
             assert self.listener.status.windows == summary["windows"]
-        return True
 
 
 @pytest.mark.slow
@@ -263,9 +256,8 @@ def test_interrupted_command_ends_cleanly_and_says_so_over_zenoh(command, moment
             t.start()
         for t in threads:
             t.join(300)
-        heard = [s.check() for s in scenarios]
+        for s in scenarios:
+            s.check()
     finally:
         for s in scenarios:
             s.close()
-    if not all(heard):
-        pytest.xfail(LISTENER_BLIND_IN_WARM_UP)

@@ -11,6 +11,7 @@ from typing import Any, Iterable
 import numpy as np
 from tqdm import tqdm
 
+from .. import interrupts
 from ..camera import Camera
 from ..config import load_config
 from ..errors import InputError
@@ -20,6 +21,9 @@ from ..io.sources import replay
 from ..io.transport import add_zenoh_arguments, open_session, run_publisher, session_config
 from ..assembly import build_runner, load_model, warm_up
 from ..runner import Runner
+
+
+WARMING_UP = "loading the model and warming up the pipeline"  # printed once a publishing session is open
 
 
 def add_pipeline_arguments(p: argparse.ArgumentParser, out_default: str | None = None) -> None:
@@ -110,11 +114,35 @@ def run_recording(args: argparse.Namespace, cfg: dict[str, Any], rec: Recording,
     stride_us = int(round(cfg["window"].get("stride_ms", 50.0) * 1000))
     t0 = (t_first // stride_us) * stride_us if start_s is None else int(round(start_s * 1e6))
     t1 = t_last + 1 if end_s is None else int(round(end_s * 1e6))
-    predictor = load_model(cfg)
-    warm_up(cfg, predictor)  # one-time costs before the run's clock starts, as for live
-    return execute(args, cfg, camera, replay(rec, t0, t1, speed=speed), live=False,
-                   total_s=max(t1 - max(t0, t_first), 0) * 1e-6, rectify_map=getattr(rec, "rectify_map", None),
-                   predictor=predictor, origin_us=t0, t_end_us=t1)
+    with ExitStack() as stack:
+        session = None
+        if args.zenoh:  # first: listeners join, and hear a run stopped in its warm-up
+            session = open_session(session_config(args))
+            stack.callback(session.close)
+        try:
+            print(WARMING_UP, flush=True)
+            predictor = load_model(cfg)
+            warm_up(cfg, predictor)  # one-time costs before the run's clock starts, as for live
+        except BaseException as exc:
+            if session is not None:
+                final_status(session, args, ended_state(exc))
+            raise
+        return execute(args, cfg, camera, replay(rec, t0, t1, speed=speed), live=False,
+                       total_s=max(t1 - max(t0, t_first), 0) * 1e-6, rectify_map=getattr(rec, "rectify_map", None),
+                       predictor=predictor, session=session, origin_us=t0, t_end_us=t1)
+
+
+def ended_state(exc: BaseException) -> str:
+    """How a run that stopped on ``exc`` before its first window ended, as the wire says it.
+    (An import cut by Ctrl-C may end in an ImportError: the flag tells.)"""
+    return "interrupted" if isinstance(exc, KeyboardInterrupt) or interrupts.requested() else "failed"
+
+
+def final_status(session, args: argparse.Namespace, state: str) -> None:
+    """Stopped before the run began (no window processed, no files written): listeners still
+    learn how it ended."""
+    with interrupts.deferred():
+        run_publisher(session, args).close(state)
 
 
 def print_summary(counts: dict[str, Any], runner: Runner, out: Path) -> None:

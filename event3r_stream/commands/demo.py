@@ -40,7 +40,6 @@ def run(args: argparse.Namespace) -> int:
     run_dir = out / "run"
     args.out = run_dir
     with open_recording(sequence) as rec:
-        print("loading the model and warming up the pipeline", flush=True)
         run_recording(args, cfg, rec, speed=1.0 if args.realtime else None)
         result = evaluate_run(run_dir, rec)
     report = write_report(out / "report", "event3r-stream demo", {"demo": result})

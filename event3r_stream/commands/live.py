@@ -6,12 +6,12 @@ from __future__ import annotations
 import argparse
 import time
 
-from .. import interrupts
 from ..camera import Camera
 from ..errors import InputError
 from ..io import open_recording
-from ..io.transport import EventSubscriber, open_session, run_publisher, session_config
-from ._pipeline import add_pipeline_arguments, execute, load_model, pipeline_config, warm_up
+from ..io.transport import EventSubscriber, open_session, session_config
+from ..assembly import load_model, warm_up
+from ._pipeline import WARMING_UP, add_pipeline_arguments, ended_state, execute, final_status, pipeline_config
 
 HELP = "reconstruct live events from zenoh (event3r/<run>/events, or --events-key)"
 
@@ -31,15 +31,14 @@ def run(args: argparse.Namespace) -> int:
     session = open_session(session_config(args))  # first: listeners join while the model loads
     try:
         try:
-            print("loading the model and warming up the pipeline", flush=True)
+            print(WARMING_UP, flush=True)
             predictor = load_model(cfg)  # before the events come: loading it after would start the run behind them
             warm_up(cfg, predictor)
             sub = EventSubscriber(session, args.run, key=args.events_key)
             first = _first_packet(sub, args.wait)
             camera = _camera(args.calibration, first.sensor_size)
-        except BaseException as exc:  # an import cut by Ctrl-C may end in an ImportError: the flag tells
-            interrupted = isinstance(exc, KeyboardInterrupt) or interrupts.requested()
-            _final_status(session, args, "interrupted" if interrupted else "failed")
+        except BaseException as exc:
+            final_status(session, args, ended_state(exc))
             raise
 
         def chunks():
@@ -54,13 +53,6 @@ def run(args: argparse.Namespace) -> int:
     finally:
         session.close()
     return 0
-
-
-def _final_status(session, args: argparse.Namespace, state: str) -> None:
-    """Stopped before the run began (no window processed, no files written): listeners still
-    learn how it ended."""
-    with interrupts.deferred():
-        run_publisher(session, args).close(state)
 
 
 def _first_packet(sub: EventSubscriber, wait_s: float):

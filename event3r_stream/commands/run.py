@@ -23,6 +23,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = pipeline_config(args)
     with open_recording(args.input, args.format) as rec:
-        print("loading the model and warming up the pipeline", flush=True)
         run_recording(args, cfg, rec, args.start, args.end, args.speed if args.realtime else None)
     return 0
