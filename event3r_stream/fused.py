@@ -35,7 +35,7 @@ from .mapping import densify, geometry
 from .mapping.fusion import FusionConfig, FusionMap
 from .mapping.odometry import HELD, KEYFRAME as ODO_KEYFRAME, LOST
 from .mapping.posegraph import PoseGraph
-from .mapping.sim3 import Sim3
+from .mapping.sim3 import Sim3, so3_exp, so3_log
 from .pipeline import KEYFRAME, PREDICTED, RESET, TRACKED, WindowPose
 from .windowing import EventWindow
 
@@ -106,7 +106,10 @@ class FusedReconstruction:
         self.counts = {KEYFRAME: 0, TRACKED: 0, PREDICTED: 0, RESET: 0, "rotation_only": 0}
         self._recent: collections.OrderedDict[float, _Window] = collections.OrderedDict()
         self._encodings: dict[int, Any] = {}
-        self._factors: dict[str, list[tuple[int, float]]] = {"geometric": [], "network": []}  # (id, scale at add)
+        self._factors: dict[str, dict[int, float]] = {"geometric": {}, "network": {}}  # id -> noise scale at add
+        self._odometry_factor: dict[int, tuple[int, int]] = {}  # keyframe k -> (previous keyframe, factor id)
+        self._net_depth: dict[int, np.ndarray] = {}  # the network's depth of the latest keyframes
+        self._unanchored: list[tuple[int, float]] = []  # (index, t_s) of windows before the first keyframes
 
     # --- the loop ------------------------------------------------------------------------
 
@@ -134,15 +137,37 @@ class FusedReconstruction:
             if r.keyframe < 0:
                 self.counts["rotation_only"] += 1
         self.counts[status] += 1
-        return WindowPose(index, t_s, self._world_pose(r.T_wc, r.keyframe), max(r.keyframe, 0),
-                          float(r.inliers), status, moved)
+        revised = self._revise_unanchored(r.keyframe, index, t_s)
+        anchor = None
+        T_wc = r.T_wc
+        if r.keyframe in self.keyframes:
+            T_kc = np.linalg.inv(self.geo.odometry.keyframes[r.keyframe].T_wc) @ r.T_wc
+            anchor = (r.keyframe, T_kc)
+            T_wc = (self.graph.pose(r.keyframe) @ Sim3(T_kc[:3, :3], T_kc[:3, 3], 1.0)).T_wc
+        return WindowPose(index, t_s, T_wc, max(r.keyframe, 0), float(r.inliers), status, moved, anchor, revised)
 
-    def _world_pose(self, T_odo: np.ndarray, kf: int) -> np.ndarray:
-        """The odometry's pose re-anchored on the optimised pose of its keyframe."""
-        if kf < 0 or kf not in self.keyframes:
-            return T_odo
-        T_kc = np.linalg.inv(self.geo.odometry.keyframes[kf].T_wc) @ T_odo
-        return (self.graph.pose(kf) @ Sim3(T_kc[:3, :3], T_kc[:3, 3], 1.0)).T_wc
+    def _revise_unanchored(self, kf: int, index: int, t_s: float) -> tuple[tuple[int, int, np.ndarray], ...]:
+        """Windows placed before the odometry initialised got its rotation only; once the first two
+        keyframes exist, those between them are placed on the motion between the two (rotation
+        and translation interpolated in time), anchored on the first."""
+        if kf not in self.keyframes:
+            self._unanchored.append((index, t_s))
+            return ()
+        if not self._unanchored:
+            return ()
+        first = min(self.keyframes)
+        later = [k for k in sorted(self.keyframes) if k != first]
+        pending, self._unanchored = self._unanchored, []
+        if not later:
+            return ()
+        t0, t1 = self.keyframes[first], self.keyframes[later[0]]
+        odo = self.geo.odometry.keyframes
+        T_01 = np.linalg.inv(odo[first].T_wc) @ odo[later[0]].T_wc
+        out = []
+        for i, t in pending:
+            if t0 <= t <= t1 and t1 > t0:
+                out.append((i, first, interpolate_pose(T_01, (t - t0) / (t1 - t0))))
+        return tuple(out)
 
     def _remember(self, t_s: float, vox: np.ndarray, enc: Any) -> None:
         self._recent[t_s] = _Window(t_s, vox.astype(np.float16), enc)
@@ -155,12 +180,15 @@ class FusedReconstruction:
         """Graph nodes, factors and pointmaps for the odometry's keyframes not in the graph yet."""
         odo = self.geo.odometry
         new = sorted(k for k in odo.keyframes if k not in self.keyframes)
+        self._refresh_odometry_factors(odo_moved)
         for k in new:
             self._add_keyframe(k)
         moved = set(self.graph.update())
         self._learn_weights()
-        moved |= {k for k in odo_moved if k in self.keyframes}
-        moved -= set(new)
+        refined = {k for k in odo_moved if k in self.keyframes} - set(new)
+        for k in sorted(refined):
+            self._restore(k)
+        moved = (moved | refined) - set(new)
         if moved and self.fmap is not None:
             self.fmap.set_poses({k: self.graph.pose(k) for k in moved if k in self.fmap})
         self.current = new[-1]
@@ -175,7 +203,7 @@ class FusedReconstruction:
             S_pk = self.graph.pose(p) @ Sim3.from_pose(np.linalg.inv(self.geo.odometry.keyframes[p].T_wc) @ odo.T_wc, 1.0)
             self.graph.add_keyframe(k, S_pk)
             S, sig = self.geo.factor(p, k)
-            self._add_factor("geometric", p, k, S, sig, robust=False)
+            self._odometry_factor[k] = (p, self._add_factor("geometric", p, k, S, sig, robust=False))
         else:
             self.graph.add_keyframe(k, Sim3.from_pose(odo.T_wc, 1.0))
         pts, conf, ba_prev = self._pointmap(k, prev[-self.config.covisibility:] if prev else [])
@@ -210,7 +238,30 @@ class FusedReconstruction:
         corrected = densify.correct_depth(net_pts[..., 2], uv, z, self.config.densify)
         if not np.isfinite(corrected.scale):  # too few landmarks: chain the scale from the previous keyframe
             corrected = self._chained(corrected, net_pts, previous)
+        else:  # kept while the bundle adjustment may still refine the landmarks
+            self._net_depth[k] = net_pts[..., 2].astype(np.float32)
+            for old in sorted(self._net_depth)[: -self.geo.config.odometry.window - 1]:
+                del self._net_depth[old]
         return (*densify.to_pointmap(corrected, self.K), pairs)
+
+    def _restore(self, k: int) -> None:
+        """Keyframe ``k``'s stored pointmap again from its landmarks as the bundle adjustment left
+        them (with the network's depth when it is still kept)."""
+        if self.fmap is None or k not in self.fmap:
+            return
+        W, H = self.size
+        uv, z = self.geo.landmarks(k, self.grid)
+        if self.net is None:
+            corrected = densify.landmark_depth((H, W), uv, z, self.config.densify)
+        elif k in self._net_depth:
+            corrected = densify.correct_depth(self._net_depth[k], uv, z, self.config.densify)
+            if not np.isfinite(corrected.scale):
+                return
+        else:
+            return
+        pts, conf = densify.to_pointmap(corrected, self.K)
+        self.fmap.remove_keyframe(k)
+        self.fmap.add_keyframe(k, pts, conf, self.graph.pose(k))
 
     def _chained(self, corrected: densify.CorrectedDepth, net_pts: np.ndarray, previous: list[int]
                  ) -> densify.CorrectedDepth:
@@ -239,16 +290,31 @@ class FusedReconstruction:
 
     # --- factors and weights --------------------------------------------------------------
 
-    def _add_factor(self, source: str, a: int, b: int, S: Sim3, sigmas: np.ndarray, robust: bool) -> None:
+    def _add_factor(self, source: str, a: int, b: int, S: Sim3, sigmas: np.ndarray, robust: bool) -> int:
         scale = self.weights.scale(source)
         fid = self.graph.add_between(a, b, S, np.asarray(sigmas) * scale, loop=robust)
-        self._factors[source].append((fid, scale))
+        self._factors[source][fid] = scale
+        return fid
+
+    def _refresh_odometry_factors(self, odo_moved: tuple[int, ...]) -> None:
+        """The odometry's factors into and out of the keyframes its bundle adjustment just moved,
+        measured again: the graph follows the refined keyframes rather than their first guess."""
+        after = {k: p for k, (p, _) in self._odometry_factor.items()}
+        for k in sorted({k for k in odo_moved if k in self._odometry_factor}
+                        | {n for n, p in after.items() if p in odo_moved}):
+            p, fid = self._odometry_factor[k]
+            S, sig = self.geo.factor(p, k)
+            scale = self.weights.scale("geometric")
+            del self._factors["geometric"][fid]
+            fid = self.graph.replace_between(fid, S, np.asarray(sig) * scale)
+            self._factors["geometric"][fid] = scale
+            self._odometry_factor[k] = (p, fid)
 
     def _learn_weights(self) -> None:
         """Each source's noise scale from its recent factors' residuals (chi2 with stated sigmas)."""
         poses = self.graph.poses()
         for source, factors in self._factors.items():
-            recent = factors[-self.config.weights.recent:]
+            recent = list(factors.items())[-self.config.weights.recent:]
             if recent:
                 chi = [self.graph.factor_chi2(fid, poses) * scale**2 for fid, scale in recent]
                 self.weights.observe(source, chi)
@@ -272,7 +338,19 @@ class FusedReconstruction:
             return np.zeros(0, np.uint64), np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
         return self.fmap.points()
 
+    def keyframe_poses(self) -> dict[int, Sim3]:
+        """Every keyframe's current optimised ``S_wk``."""
+        return self.graph.poses()
+
     def summary(self) -> dict[str, Any]:
         """What the run's summary reports about the sources: their counts and learned noise scales."""
         return {"mode": self.config.mode, "odometry": dict(self.geo.odometry.counts),
                 "tracker": dict(self.geo.tracker.stats), "noise_scale": self.weights.summary()}
+
+
+def interpolate_pose(T: np.ndarray, alpha: float) -> np.ndarray:
+    """The rigid motion ``alpha`` of the way along ``T`` (rotation by its angle, translation linearly)."""
+    out = np.eye(4)
+    out[:3, :3] = so3_exp(alpha * so3_log(T[:3, :3]))
+    out[:3, 3] = alpha * T[:3, 3]
+    return out

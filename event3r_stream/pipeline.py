@@ -72,6 +72,10 @@ class WindowPose:
     quality: float
     status: str  # KEYFRAME, TRACKED, PREDICTED (gate rejected) or RESET (tracking re-anchored)
     moved: tuple[int, ...] = ()  # keyframes whose optimized poses changed
+    # the pose as keyframe ``anchor[0]``'s optimised pose times the rigid ``anchor[1]`` (T_kc), so
+    # that the written trajectory follows later optimisation (None: ``T_wc`` as it is)
+    anchor: tuple[int, np.ndarray] | None = None
+    revised: tuple[tuple[int, int, np.ndarray], ...] = ()  # (earlier window index, keyframe, T_kc)
 
 
 @dataclass
@@ -334,6 +338,10 @@ class Reconstruction:
     def summary(self) -> dict[str, Any]:
         """What the run's summary reports about the front end."""
         return {"mode": "network"}
+
+    def keyframe_poses(self) -> dict[int, Sim3]:
+        """Every keyframe's current optimised ``S_wk``."""
+        return self.graph.poses()
 
     def map_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(ids, points, confidence)`` of the fused map."""

@@ -42,6 +42,7 @@ from .camera import GridFit
 from .events import Events
 from .io import outputs
 from .pipeline import KEYFRAME, WindowPose
+from .mapping.sim3 import Sim3
 from .poses import tum_rows
 from .voxel import Voxelizer
 from .windowing import EventWindow, Windower
@@ -128,6 +129,8 @@ class Runner:
         self.viewer = viewer
         self.sensor = voxelizer.camera
         self.rows: list[np.ndarray] = []
+        self.anchors: dict[int, tuple[int, np.ndarray]] = {}  # row -> (keyframe, T_kc): re-anchored when written
+        self._row_of: dict[int, int] = {}  # window index -> row
         self.latency_ms: list[float] = []  # window queued -> its pose out
         self.compute_ms: list[float] = []  # voxelization + encoding + reconstruction step
         self.lock = threading.Lock()  # guards the reconstruction against zenoh's query threads
@@ -216,6 +219,14 @@ class Runner:
         t0 = time.perf_counter()
         with self.lock:
             pose = self.recon.step(vox, window.t_ref_s, window.index, encoded=enc)
+            for kf in pose.moved:  # their stored depth may have been refined
+                self._depth_cache.pop(kf, None)
+            self._row_of[pose.index] = len(self.rows)
+            if pose.anchor is not None:
+                self.anchors[len(self.rows)] = pose.anchor
+            for index, kf, T_kc in pose.revised:
+                if index in self._row_of:
+                    self.anchors[self._row_of[index]] = (kf, T_kc)
             self.rows.append(tum_rows([pose.t_s], pose.T_wc)[0])
         self.events += len(window.events)
         if self._t_first is None:
@@ -267,7 +278,19 @@ class Runner:
 
     def _trajectory_rows(self) -> np.ndarray:
         with self.lock:
-            return np.array(self.rows, dtype=np.float64).reshape(-1, 8)
+            return self._anchored_rows()
+
+    def _anchored_rows(self) -> np.ndarray:
+        """The trajectory, each anchored window placed on its keyframe's current optimised pose
+        (caller holds the lock)."""
+        rows = np.array(self.rows, dtype=np.float64).reshape(-1, 8)
+        if self.anchors:
+            poses = self.recon.keyframe_poses()
+            for row, (kf, T_kc) in self.anchors.items():
+                if kf in poses:
+                    S = poses[kf] @ Sim3(T_kc[:3, :3], T_kc[:3, 3], 1.0)
+                    rows[row] = tum_rows([rows[row, 0]], S.T_wc)[0]
+        return rows
 
     # --- outputs ---------------------------------------------------------------------------
 
@@ -296,7 +319,7 @@ class Runner:
     def flush(self) -> dict[str, Any]:
         """Write every output file atomically for what was processed so far."""
         with self.lock:
-            rows = np.array(self.rows, dtype=np.float64).reshape(-1, 8)
+            rows = self._anchored_rows()
             states = self.recon.keyframe_states()
             _, pts, conf = self.recon.map_points()
             current = self.recon.current

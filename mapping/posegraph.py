@@ -87,6 +87,7 @@ class PoseGraph:
         self._nodes: set[int] = set()
         self._pending_nodes: dict[int, Sim3] = {}  # initial guesses not in ISAM2 yet
         self._pending_touched: set[int] = set()
+        self._pending_removals: list[int] = []  # ISAM2 indices of replaced factors
         self._next_id = 0
 
     # --- building -----------------------------------------------------------------------------
@@ -133,6 +134,20 @@ class PoseGraph:
         self._pending_touched.update((a, b))
         return fid
 
+    def replace_between(self, fid: int, measured: Sim3, sigmas: np.ndarray) -> int:
+        """A new measurement for factor ``fid``'s keyframes (e.g. after a bundle adjustment refined
+        them), swapped in at the next ``update``; returns the new factor's id."""
+        f = self._factors.get(fid)
+        if f is None:
+            raise ValueError(f"no factor with id {fid} in the pose graph")
+        if f.isam_index < 0:
+            self._factors.pop(fid)
+            self._drop_pending(fid)
+        else:
+            self._factors.pop(fid)
+            self._pending_removals.append(f.isam_index)
+        return self.add_between(f.a, f.b, measured, sigmas, loop=f.loop)
+
     def add_loop(self, a: int, b: int, measured: Sim3 | RelativePose, sigmas: np.ndarray | None = None) -> int:
         """A loop closure ``S_ab`` under the robust kernel; the next ``update`` iterates more."""
         return self.add_between(a, b, measured, sigmas, loop=True)
@@ -160,7 +175,8 @@ class PoseGraph:
         are those of the new factors (ISAM2 moves older keyframes only by tiny amounts then; call
         ``poses()`` for all of them).
         """
-        result = self._isam.update(self._pending_graph, self._pending_values)
+        result = self._isam.update(self._pending_graph, self._pending_values, self._pending_removals)
+        self._pending_removals = []
         for fid, idx in zip(self._pending_ids, result.getNewFactorsIndices()):
             if fid >= 0:
                 self._factors[fid].isam_index = int(idx)

@@ -162,3 +162,21 @@ def test_gtsam_4_3_and_newer_are_accepted(installed):
     from event3r_stream.mapping import check_gtsam_version
 
     check_gtsam_version(installed)
+
+
+def test_a_replaced_factor_moves_the_graph_to_the_new_measurement():
+    """A factor measured again (a bundle adjustment refined its keyframes) is swapped in ISAM2:
+    the old measurement no longer counts, both before and after it reached ISAM2."""
+    graph = PoseGraph()
+    graph.add_keyframe(0, Sim3.identity())
+    graph.add_keyframe(1, Sim3(np.eye(3), [1.0, 0, 0], 1.0))
+    fid = graph.add_between(0, 1, Sim3(np.eye(3), [1.0, 0, 0], 1.0), np.full(7, 0.01))
+    graph.update()
+    fid = graph.replace_between(fid, Sim3(np.eye(3), [0.0, 2.0, 0], 1.0), np.full(7, 0.01))
+    graph.update(extra_iterations=5)
+    np.testing.assert_allclose(graph.pose(1).t, [0.0, 2.0, 0.0], atol=1e-3)
+    fid = graph.replace_between(fid, Sim3(np.eye(3), [1.0, 1.0, 1.0], 1.0), np.full(7, 0.01))
+    graph.replace_between(fid, Sim3(np.eye(3), [0.0, 0.0, 3.0], 1.0), np.full(7, 0.01))  # replaces a pending one
+    graph.update(extra_iterations=5)
+    np.testing.assert_allclose(graph.pose(1).t, [0.0, 0.0, 3.0], atol=1e-3)
+    assert len(graph.factor_ids()) == 1
