@@ -91,8 +91,9 @@ def _run(chosen: str | None, argv: list[str], name: str) -> int:
 
 
 def _interrupted(name: str) -> int:
-    print(f"{name}: interrupted", file=sys.stderr)
-    interrupts.said_last_line()
+    with interrupts.blocked():  # a second signal now would write its line into the middle of this one
+        print(f"{name}: interrupted", file=sys.stderr, flush=True)
+        interrupts.said_last_line()
     return interrupts.exit_code()
 
 

@@ -43,7 +43,7 @@ from .events import Events
 from .io import outputs
 from .pipeline import KEYFRAME, WindowPose
 from .mapping.sim3 import Sim3
-from .poses import tum_rows
+from .poses import matrices, tum_rows
 from .voxel import Voxelizer
 from .windowing import EventWindow, Windower
 
@@ -129,8 +129,7 @@ class Runner:
         self.viewer = viewer
         self.sensor = voxelizer.camera
         self.rows: list[np.ndarray] = []
-        self.anchors: dict[int, tuple[int, np.ndarray]] = {}  # row -> (keyframe, T_kc): re-anchored when written
-        self._row_of: dict[int, int] = {}  # window index -> row
+        self.poses: list[WindowPose] = []  # as streamed; the files place them on the final keyframes
         self.latency_ms: list[float] = []  # window queued -> its pose out
         self.compute_ms: list[float] = []  # voxelization + encoding + reconstruction step
         self.lock = threading.Lock()  # guards the reconstruction against zenoh's query threads
@@ -205,6 +204,7 @@ class Runner:
                 summary = self.flush()
                 if self.publisher is not None:
                     self._publish_delta()  # the map's last changes (deltas go out every delta_every windows)
+                    self._publish_placed()
                     # the counts of the files (a signal may have come between a window's pose and its status)
                     self.publisher.status(self.counts(recent=STATUS_WINDOWS))
                     failed = sys.exc_info()[0] is not None
@@ -221,13 +221,8 @@ class Runner:
             pose = self.recon.step(vox, window.t_ref_s, window.index, encoded=enc)
             for kf in pose.moved:  # their stored depth may have been refined
                 self._depth_cache.pop(kf, None)
-            self._row_of[pose.index] = len(self.rows)
-            if pose.anchor is not None:
-                self.anchors[len(self.rows)] = pose.anchor
-            for index, kf, T_kc in pose.revised:
-                if index in self._row_of:
-                    self.anchors[self._row_of[index]] = (kf, T_kc)
             self.rows.append(tum_rows([pose.t_s], pose.T_wc)[0])
+            self.poses.append(pose)
         self.events += len(window.events)
         if self._t_first is None:
             self._t_first = window.t0_us * 1e-6
@@ -260,6 +255,19 @@ class Runner:
         if (pose.status == KEYFRAME or pose.moved) and self.recon.fmap is not None:
             self.viewer.map(*self.recon.fmap.downsampled(2 * self.recon.fmap.config.voxel_size))
 
+    def _publish_placed(self, timeout_s: float = 5.0) -> None:
+        """The windows whose written pose differs from the one streamed (optimisation moved their
+        keyframe since), published again so that listeners end with the trajectory of the files;
+        paced on the publisher's queue, which drops the oldest when full."""
+        with self.lock:
+            placed, streamed = self._anchored_rows(), np.array(self.rows, dtype=np.float64).reshape(-1, 8)
+        changed = np.flatnonzero(np.abs(placed - streamed).max(axis=1) > 0) if len(placed) else []
+        deadline = time.monotonic() + timeout_s
+        for i in changed:
+            while self.publisher.pending() > 64 and time.monotonic() < deadline:
+                time.sleep(0.001)
+            self.publisher.pose(placed[i, 0], matrices(placed[i:i + 1])[0], self.poses[i].keyframe, self.poses[i].quality)
+
     def _publish_delta(self) -> None:
         with self.lock:
             if self.recon.fmap is None or self.recon.fmap.version == self._map_since:
@@ -284,13 +292,8 @@ class Runner:
         """The trajectory, each anchored window placed on its keyframe's current optimised pose
         (caller holds the lock)."""
         rows = np.array(self.rows, dtype=np.float64).reshape(-1, 8)
-        if self.anchors:
-            poses = self.recon.keyframe_poses()
-            for row, (kf, T_kc) in self.anchors.items():
-                if kf in poses:
-                    S = poses[kf] @ Sim3(T_kc[:3, :3], T_kc[:3, 3], 1.0)
-                    rows[row] = tum_rows([rows[row, 0]], S.T_wc)[0]
-        return rows
+        anchors = window_anchors(self.poses)
+        return placed_rows(rows, anchors, self.recon.keyframe_poses()) if anchors else rows
 
     # --- outputs ---------------------------------------------------------------------------
 
@@ -358,6 +361,31 @@ class Runner:
             np.array(t, dtype=np.float64), np.array(T).reshape(-1, 4, 4), sensor_K,
             np.array(depth, np.float32) if depth else empty, np.array(conf, np.float32) if conf else empty,
         )
+
+
+def window_anchors(poses: list[WindowPose]) -> dict[int, tuple[int, np.ndarray]]:
+    """Row -> ``(keyframe, T_kc)`` of a run's window poses in order (their anchors, and the
+    revisions later windows made of earlier ones)."""
+    row_of = {p.index: i for i, p in enumerate(poses)}
+    anchors = {}
+    for i, p in enumerate(poses):
+        if p.anchor is not None:
+            anchors[i] = p.anchor
+        for index, kf, T_kc in p.revised:
+            if index in row_of:
+                anchors[row_of[index]] = (kf, T_kc)
+    return anchors
+
+
+def placed_rows(rows: np.ndarray, anchors: dict[int, tuple[int, np.ndarray]], keyframe_poses: dict[int, Sim3]
+                ) -> np.ndarray:
+    """TUM ``rows`` with each anchored row placed on its keyframe's pose in ``keyframe_poses``."""
+    rows = np.array(rows, dtype=np.float64).reshape(-1, 8)
+    for row, (kf, T_kc) in anchors.items():
+        if kf in keyframe_poses:
+            S = keyframe_poses[kf] @ Sim3(T_kc[:3, :3], T_kc[:3, 3], 1.0)
+            rows[row] = tum_rows([rows[row, 0]], S.T_wc)[0]
+    return rows
 
 
 def resample_measured(depth: np.ndarray, conf: np.ndarray, grid: GridFit, width: int, height: int

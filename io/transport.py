@@ -326,6 +326,11 @@ class RunPublisher:
         with self._cv:
             return self._cv.wait_for(lambda: not self._queue and not self._busy, timeout)
 
+    def pending(self) -> int:
+        """Messages queued and not sent yet (a caller with many to send paces itself on it)."""
+        with self._cv:
+            return len(self._queue)
+
     def close(self, state: str = "finished", timeout: float = 5.0) -> None:
         """Send the final status (``state``: finished, failed or interrupted), flush, stop the
         sender, undeclare everything."""

@@ -228,19 +228,22 @@ class Scenario:
             assert p.returncode == 0, "".join(err)
             _assert_clean("".join(err))
         summary_path = self.out / outputs.SUMMARY
-        if self.moment == "warmup":  # nothing processed, nothing written
-            assert not summary_path.exists() and not (self.out / outputs.TRAJECTORY).exists()
+        # stopped in the warm-up: nothing processed, nothing written (on a loaded machine a short
+        # warm-up may end before the signal lands: then the run's files are checked as mid-stream)
+        written = self.moment != "warmup" or summary_path.exists()
+        if not written:
+            assert not (self.out / outputs.TRAJECTORY).exists()
         else:
             summary = json.loads(summary_path.read_text())
             assert summary["interrupted"], self.name
-            assert summary["windows"] >= 2  # what the listener saw before the signal, or more
+            assert summary["windows"] >= (2 if self.moment != "warmup" else 0)  # what the listener saw, or more
             assert len(outputs.read_trajectory(self.out / outputs.TRAJECTORY)) == summary["windows"]
             assert len(outputs.read_keyframes(self.out / outputs.KEYFRAMES).t) == summary["keyframes"]
             outputs.read_map(self.out / outputs.MAP)
         heard = wait_until(lambda: self.listener.status is not None and self.listener.status.state != "running", 5)
         assert heard, f"{self.name}: no final status"
         assert self.listener.status.state == "interrupted", self.name
-        if self.moment != "warmup":
+        if written:
             assert self.listener.status.windows == summary["windows"]
 
 

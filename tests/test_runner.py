@@ -29,6 +29,7 @@ from event3r_stream.io.listener import RunListener
 from event3r_stream.io.sources import replay
 from event3r_stream.io.transport import open_session, zenoh_config
 from event3r_stream.poses import tum_rows
+from event3r_stream.runner import placed_rows, window_anchors
 from event3r_stream.model import Predictor, build_model, load_model_config
 from event3r_stream.sim.catalogue import lookup
 from event3r_stream.sim.sequence import simulate_file
@@ -158,7 +159,8 @@ def test_encoding_ahead_on_its_own_thread_gives_the_poses_of_the_plain_loop(sequ
             poses.append(plain.step(vox, w.t_ref_s, w.index, encoded=plain.encode(vox, w)))
     rows = outputs.read_trajectory(tmp_path / "threads" / "trajectory.tum")
     assert len(rows) == len(poses) == summary["windows"] == 15
-    np.testing.assert_allclose(rows, np.array([tum_rows([p.t_s], p.T_wc)[0] for p in poses]), atol=1e-6)
+    streamed = np.array([tum_rows([p.t_s], p.T_wc)[0] for p in poses])  # as written: on the final keyframes
+    np.testing.assert_allclose(rows, placed_rows(streamed, window_anchors(poses), plain.keyframe_poses()), atol=1e-6)
     assert summary["tracking"] == plain.counts
 
 
