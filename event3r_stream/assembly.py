@@ -44,11 +44,6 @@ def load_model(cfg: dict[str, Any]):
     return Predictor.from_checkpoint(path, device=model.get("device", "auto"))
 
 
-def frontend_mode(cfg: dict[str, Any]) -> str:
-    """The ``[frontend] mode`` of a pipeline config (``"both"`` by default)."""
-    return FusedConfig.from_dict(cfg).mode
-
-
 def build_reconstruction(cfg: dict[str, Any], camera: Camera, predictor, rectify_map=None
                          ) -> tuple[Voxelizer, Reconstruction | FusedReconstruction]:
     """The voxelizer at the model's grid for ``camera`` and the loop that ``[frontend] mode`` names,

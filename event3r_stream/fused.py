@@ -35,8 +35,9 @@ from .mapping import densify, geometry
 from .mapping.fusion import FusionConfig, FusionMap
 from .mapping.odometry import HELD, KEYFRAME as ODO_KEYFRAME, LOST
 from .mapping.posegraph import PoseGraph
-from .mapping.sim3 import Sim3, so3_exp, so3_log
+from .mapping.sim3 import Sim3
 from .pipeline import KEYFRAME, PREDICTED, RESET, TRACKED, WindowPose
+from .poses import interpolate, tum_rows
 from .windowing import EventWindow
 
 MODES = ("geometric", "network", "both")
@@ -161,13 +162,13 @@ class FusedReconstruction:
         if not later:
             return ()
         t0, t1 = self.keyframes[first], self.keyframes[later[0]]
+        between = [(i, t) for i, t in pending if t0 <= t <= t1 and t1 > t0]
+        if not between:
+            return ()
         odo = self.geo.odometry.keyframes
         T_01 = np.linalg.inv(odo[first].T_wc) @ odo[later[0]].T_wc
-        out = []
-        for i, t in pending:
-            if t0 <= t <= t1 and t1 > t0:
-                out.append((i, first, interpolate_pose(T_01, (t - t0) / (t1 - t0))))
-        return tuple(out)
+        T = interpolate(tum_rows([t0, t1], np.stack([np.eye(4), T_01])), [t for _, t in between])
+        return tuple((i, first, T_kc) for (i, _), T_kc in zip(between, T))
 
     def _remember(self, t_s: float, vox: np.ndarray, enc: Any) -> None:
         self._recent[t_s] = _Window(t_s, vox.astype(np.float16), enc)
@@ -232,7 +233,7 @@ class FusedReconstruction:
             if enc_p is not None:
                 pairs[p] = self.net.pair(enc_p, enc)
         if pairs:
-            net_pts = pairs[previous[-1]][1].pts1  # order (k, p): k's points in k's frame
+            net_pts = pairs[max(pairs)][1].pts1  # order (k, latest p): k's points in k's frame
         else:
             net_pts = self.net.pair(enc, enc)[0].pts1
         corrected = densify.correct_depth(net_pts[..., 2], uv, z, self.config.densify)
@@ -346,11 +347,3 @@ class FusedReconstruction:
         """What the run's summary reports about the sources: their counts and learned noise scales."""
         return {"mode": self.config.mode, "odometry": dict(self.geo.odometry.counts),
                 "tracker": dict(self.geo.tracker.stats), "noise_scale": self.weights.summary()}
-
-
-def interpolate_pose(T: np.ndarray, alpha: float) -> np.ndarray:
-    """The rigid motion ``alpha`` of the way along ``T`` (rotation by its angle, translation linearly)."""
-    out = np.eye(4)
-    out[:3, :3] = so3_exp(alpha * so3_log(T[:3, :3]))
-    out[:3, 3] = alpha * T[:3, 3]
-    return out

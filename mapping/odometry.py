@@ -452,11 +452,11 @@ class Odometry:
         """``(track ids, undistorted pixels (N,2), camera-frame points (N,3))`` of the landmarks
         that keyframe ``k`` saw."""
         kfr = self.keyframes[k]
-        pool = {**self.retired, **self.landmarks}
-        sel = np.fromiter((int(j) in pool for j in kfr.ids), bool, len(kfr.ids))
+        found = [self.landmarks.get(int(j), self.retired.get(int(j))) for j in kfr.ids]  # no merged copy
+        sel = np.fromiter((x is not None for x in found), bool, len(found))
         if not sel.any():
             return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3))
-        X = np.stack([pool[int(j)] for j in kfr.ids[sel]])
+        X = np.stack([x for x in found if x is not None])
         return kfr.ids[sel], kfr.uv[sel], _in_camera(kfr.T_wc, X)
 
     def relative(self, a: int, b: int) -> np.ndarray:

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 import frontend_scenes as fs
-from event3r_stream.assembly import build_reconstruction, frontend_mode
+from event3r_stream.assembly import build_reconstruction
 from event3r_stream.frontend.network import NetworkSource
 from event3r_stream.frontend.weights import SourceWeights
 from event3r_stream.fused import FusedConfig, FusedReconstruction
@@ -384,7 +384,7 @@ def test_the_frontend_mode_picks_the_loop():
     without the network, "both" (the default) with it; anything else is refused by name."""
     scene, _ = fs.room_event_scene()
     cam, predictor = fs.event_camera(), model(scene.truth)
-    assert frontend_mode({}) == "both"
+    assert FusedConfig.from_dict({}).mode == "both"
     _, recon = build_reconstruction({"frontend": {"mode": "network"}}, cam, predictor)
     assert isinstance(recon, Reconstruction)
     geometric = {"frontend": {"mode": "geometric", "odometry": {"min_tracks": 20}}}
