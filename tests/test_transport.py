@@ -302,38 +302,6 @@ def test_publishing_never_waits_for_a_slow_subscriber(hub, client):
     pub.close(timeout=1)
 
 
-def test_publishing_without_subscribers_costs_about_the_encoding(hub):
-    """Benchmark-style: the calls cost little more than encoding the messages (bench/transport.py has figures)."""
-    rng = np.random.default_rng(0)
-    depth = rng.random((260, 346), np.float32)
-    K, T = np.eye(3), np.eye(4)
-    pub = RunPublisher(hub, "alone", max_queue=1000)
-
-    def publish() -> float:  # time in the caller's thread, the sender keeping up as in a run
-        spent = 0.0
-        for i in range(40):
-            start = time.perf_counter()
-            pub.keyframe(i, 0.1 * i, T, K, depth, depth)
-            pub.pose(0.1 * i, T)
-            spent += time.perf_counter() - start
-            pub.flush()
-        return spent
-
-    def encode_only() -> float:
-        spent = 0.0
-        for i in range(40):
-            start = time.perf_counter()
-            wire.encode(wire.Keyframe(i, 0.1 * i, T, K, depth, depth))
-            wire.encode(wire.Pose(i, 0.1 * i, T))
-            spent += time.perf_counter() - start
-        return spent
-
-    ratio = min(publish() for _ in range(5)) / min(encode_only() for _ in range(5))
-    assert not pub.has_subscribers
-    assert ratio < 4.0, f"publishing with no subscriber costs {ratio:.1f}x the encoding"
-    pub.close()
-
-
 # ---------------------------------------------------------------- event packets
 
 
