@@ -1,9 +1,20 @@
 """Readers, writers, sources and the zenoh transport (imported as ``event3r_stream.io``).
 
 Depends only on the core types (:mod:`event3r_stream.events`, ``camera``, ``config``);
-never on the model.
+never on the model. ``open_recording`` comes from :mod:`.formats` (the table of formats),
+imported on first use: a program that only needs the transport does not load every reader.
 """
 
-from .recording import GroundTruth, Recording, open_recording, register_format
+from typing import Any
 
-__all__ = ["GroundTruth", "Recording", "open_recording", "register_format"]
+from .recording import GroundTruth, Recording
+
+__all__ = ["GroundTruth", "Recording", "open_recording"]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "open_recording":
+        from .formats import open_recording
+
+        return open_recording
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -18,12 +18,10 @@ import numpy as np
 from ..camera import Camera
 from ..errors import InputError
 from .h5_events import H5ColumnsRecording, is_h5_with, open_h5, read_h5
-from .recording import register_format
 
 SENSOR = (640, 480)
 
 
-@register_format
 class DsecRecording(H5ColumnsRecording):
     """One DSEC event camera (left or right)."""
 

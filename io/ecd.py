@@ -17,7 +17,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import InputError
-from .recording import GroundTruth, StreamedRecording, register_format, require_nonempty_file
+from .recording import GroundTruth, StreamedRecording, require_nonempty_file
 from .text_events import iter_text_blocks, looks_like_event_text
 from .tum import read_tum
 
@@ -25,7 +25,6 @@ SENSOR = (240, 180)
 EVENT_FILES = ("events.txt", "events.zip")
 
 
-@register_format
 class EcdRecording(StreamedRecording):
     """A folder of the Event Camera Dataset layout (or a bare ``events.txt``)."""
 

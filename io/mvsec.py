@@ -16,14 +16,13 @@ import numpy as np
 
 from ..errors import InputError
 from .h5_events import is_h5_with, open_h5, read_h5, require
-from .recording import GroundTruth, IndexedRecording, register_format
+from .recording import GroundTruth, IndexedRecording
 from ..poses import tum_rows
 
 EVENTS = "davis/left/events"
 SENSOR = (346, 260)
 
 
-@register_format
 class MvsecRecording(IndexedRecording):
     """The left DAVIS of an MVSEC sequence."""
 

@@ -16,12 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, first_line
-from .recording import IndexedRecording, register_format, require_nonempty_file
+from .recording import IndexedRecording, require_nonempty_file
 
 _SCAN = 1 << 22
 
 
-@register_format
 class NumpyRecording(IndexedRecording):
     """Events from ``.npy`` (structured) or ``.npz`` (one array per field)."""
 

@@ -18,14 +18,13 @@ from ..errors import InputError
 from ..events import P_DTYPE, T_DTYPE, X_DTYPE, Events
 from .files import commit, temp_sibling
 from .h5_events import H5ColumnsRecording, is_h5_with, open_h5, read_h5, require
-from .recording import GroundTruth, register_format
+from .recording import GroundTruth
 
 FORMAT = "event3r-stream/1"
 _EVENT_FIELDS = {"x": X_DTYPE, "y": X_DTYPE, "t": T_DTYPE, "p": P_DTYPE}
 _H5_CHUNK = 1 << 18
 
 
-@register_format
 class ProjectH5Recording(H5ColumnsRecording):
     """Reader of the project format: seeks through ``ms_to_idx``, reads contiguous slices."""
 

@@ -21,7 +21,7 @@ from typing import BinaryIO, Iterator
 import numpy as np
 
 from ..errors import InputError
-from .recording import StreamedRecording, register_format, require_nonempty_file
+from .recording import StreamedRecording, require_nonempty_file
 
 BLOCK_BYTES = 1 << 23
 FALLBACK_SIZE = (1280, 720)
@@ -81,7 +81,6 @@ def sensor_size(header: dict[str, str], path: Path) -> tuple[int, int]:
     return FALLBACK_SIZE
 
 
-@register_format
 class PropheseeRawRecording(StreamedRecording):
     """A Prophesee ``.raw`` file in EVT 2.0 or EVT 3.0."""
 

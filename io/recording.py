@@ -2,8 +2,8 @@
 
 A :class:`Recording` streams :class:`~event3r_stream.events.Events` chunks in bounded memory,
 seeks to a time range, and exposes the calibration and ground truth its format carries.
-Formats register themselves with :func:`register_format`; :func:`open_recording` picks one by
-content first and by name second.
+The table of formats and :func:`~event3r_stream.io.formats.open_recording` live in
+:mod:`~event3r_stream.io.formats`, which imports the readers (none of them imports it back).
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ class Recording(abc.ABC):
     ``camera`` is None when the format carries no calibration. ``rectify_map`` is an optional
     ``(H, W, 2)`` float32 table of the rectified ``(u, v)`` of every sensor pixel (DSEC ships
     one) that replaces the camera's own undistortion in :class:`~event3r_stream.voxel.Voxelizer`.
-    ``check_order`` is cleared by :func:`open_recording` when the caller asked for sorting.
+    ``check_order`` is cleared by ``open_recording`` when the caller asked for sorting.
     """
 
     format: ClassVar[str]
@@ -297,52 +297,3 @@ def sorted_copy(recording: Recording) -> MemoryRecording:
     out = MemoryRecording(events, recording.path, recording.camera, recording.groundtruth, recording.rectify_map)
     recording.close()
     return out
-
-
-_FORMATS: list[type[Recording]] = []
-
-
-def register_format(cls: type[Recording]) -> type[Recording]:
-    """Class decorator: make a format known to :func:`open_recording`."""
-    _FORMATS.append(cls)
-    return cls
-
-
-def formats() -> dict[str, type[Recording]]:
-    """Known formats by name."""
-    _load_builtin_formats()
-    return {cls.format: cls for cls in _FORMATS}
-
-
-def open_recording(path: str | Path, format: str | None = None, *, sort: bool = False) -> Recording:
-    """Open ``path`` with the named format, or the one its content (then its name) shows.
-
-    ``sort=True`` accepts unsorted timestamps: the recording is read whole, sorted in memory
-    (with a warning if it was unsorted) and returned as a :class:`MemoryRecording`.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "no such file or folder")
-    cls = _pick_format(path, format)
-    recording = cls(path)
-    return sorted_copy(recording) if sort else recording
-
-
-def _pick_format(path: Path, format: str | None) -> type[Recording]:
-    known = formats()
-    if format is not None:
-        if format not in known:
-            raise InputError(path, f"unknown format {format!r} (known: {', '.join(sorted(known))})")
-        return known[format]
-    for cls in known.values():
-        if cls.sniff(path):
-            return cls
-    for cls in known.values():
-        if any(path.name.lower().endswith(s) for s in cls.suffixes):
-            return cls
-    raise InputError(path, f"unknown event format (known: {', '.join(sorted(known))})")
-
-
-def _load_builtin_formats() -> None:
-    """Import the modules that register the built-in formats (content sniffing runs in this order)."""
-    from . import project_h5, mvsec, dsec, tumvie, ecd, prophesee, vendor, numpy_files  # noqa: F401

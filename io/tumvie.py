@@ -19,13 +19,12 @@ from ..camera import Camera
 from ..errors import InputError
 from .h5_events import H5ColumnsRecording, is_h5_with, open_h5
 from .project_h5 import FORMAT as PROJECT_FORMAT
-from .recording import GroundTruth, register_format
+from .recording import GroundTruth
 from .tum import read_tum
 
 SENSOR = (1280, 720)
 
 
-@register_format
 class TumVieRecording(H5ColumnsRecording):
     """One TUM-VIE event camera."""
 

@@ -13,7 +13,7 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import InputError, first_line
-from .recording import StreamedRecording, register_format, require_nonempty_file
+from .recording import StreamedRecording, require_nonempty_file
 
 MAGIC = {"aedat": b"#!AER-DAT4.0\r\n", "es": b"Event Stream"}
 
@@ -54,7 +54,6 @@ class FaeryRecording(StreamedRecording):
             raise InputError(self.path, f"cannot decode as {self.format} ({first_line(exc)})") from None
 
 
-@register_format
 class Aedat4Recording(FaeryRecording):
     format = "aedat4"
     file_type = "aedat"
@@ -65,7 +64,6 @@ class Aedat4Recording(FaeryRecording):
         return _starts_with(path, MAGIC["aedat"])
 
 
-@register_format
 class EsRecording(FaeryRecording):
     format = "es"
     file_type = "es"
@@ -76,7 +74,6 @@ class EsRecording(FaeryRecording):
         return _starts_with(path, MAGIC["es"])
 
 
-@register_format
 class DatRecording(FaeryRecording):
     """Prophesee DAT (CD events, version 2)."""
 

@@ -1,0 +1,60 @@
+"""The table of event formats and format detection: the one place a new reader is added.
+
+This module imports every reader and owns the table; no reader imports it back
+(:mod:`~event3r_stream.io.recording` holds the interface only), so io/ has no import cycle.
+Content sniffing tries the formats in table order, then file-name suffixes in the same order.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import InputError
+from .dsec import DsecRecording
+from .ecd import EcdRecording
+from .mvsec import MvsecRecording
+from .numpy_files import NumpyRecording
+from .project_h5 import ProjectH5Recording
+from .prophesee import PropheseeRawRecording
+from .recording import Recording, sorted_copy
+from .tumvie import TumVieRecording
+from .vendor import Aedat4Recording, DatRecording, EsRecording
+
+FORMATS: tuple[type[Recording], ...] = (
+    ProjectH5Recording, MvsecRecording, DsecRecording, TumVieRecording, EcdRecording,
+    PropheseeRawRecording, Aedat4Recording, EsRecording, DatRecording, NumpyRecording,
+)
+
+
+def formats() -> dict[str, type[Recording]]:
+    """Known formats by name, in detection order."""
+    return {cls.format: cls for cls in FORMATS}
+
+
+def open_recording(path: str | Path, format: str | None = None, *, sort: bool = False) -> Recording:
+    """Open ``path`` with the named format, or the one its content (then its name) shows.
+
+    ``sort=True`` accepts unsorted timestamps: the recording is read whole, sorted in memory
+    (with a warning if it was unsorted) and returned as a :class:`MemoryRecording`.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "no such file or folder")
+    cls = _pick_format(path, format)
+    recording = cls(path)
+    return sorted_copy(recording) if sort else recording
+
+
+def _pick_format(path: Path, format: str | None) -> type[Recording]:
+    known = formats()
+    if format is not None:
+        if format not in known:
+            raise InputError(path, f"unknown format {format!r} (known: {', '.join(sorted(known))})")
+        return known[format]
+    for cls in FORMATS:
+        if cls.sniff(path):
+            return cls
+    for cls in FORMATS:
+        if any(path.name.lower().endswith(s) for s in cls.suffixes):
+            return cls
+    raise InputError(path, f"unknown event format (known: {', '.join(sorted(known))})")
