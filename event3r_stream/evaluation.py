@@ -6,7 +6,8 @@
   Normal Consistency of the map after the trajectory's Sim(3) alignment.
 - :func:`evaluate_pairs`: Event3R on pairs of windows of a recording: view-1 depth AbsRel /
   delta<1.25 next to a constant-depth predictor on the same frames, and the two-view relative
-  pose error (rotation, translation direction) of the pair's Sim(3).
+  pose error (rotation, translation direction) of the pair's Sim(3); optionally the
+  :func:`layout_test` (flipped, rotated, time-shuffled and empty input) on the same pairs.
 
 Ground-truth depth is on the raw (distorted) sensor grid; it is resampled onto the undistorted
 grid the predictions live on (:meth:`Camera.sample_raw`).
@@ -23,6 +24,7 @@ import numpy as np
 from . import metrics, poses
 from .camera import GridFit
 from .errors import InputError
+from .events import Events
 from .io import Recording, outputs
 from .voxel import Voxelizer
 from .windowing import Windower
@@ -103,24 +105,50 @@ def _reconstruction(ref, est, pts, pairs, K, max_points, seed) -> dict[str, floa
 
 @dataclass(frozen=True)
 class PairSpec:
-    """Which window pairs of a sequence are evaluated."""
+    """Which window pairs of a sequence are evaluated, and whether the layout test runs on them."""
 
     gaps: tuple[int, ...] = (1, 2, 4)  # window index differences
     stride: int = 2  # first windows every this many windows
     min_events: int = 200
+    layout: bool = False  # also the layout test (four more predictions per pair, see layout_test)
+    shuffle_seed: int = 0
 
 
-def windows_with_truth(rec: Recording, vox: Voxelizer, min_events: int) -> Iterator[tuple[float, np.ndarray, np.ndarray]]:
-    """``(t_ref_s, voxels, gt depth on the model grid)`` for every window with ground-truth depth."""
+@dataclass
+class TruthWindow:
+    """A window with ground-truth depth: its voxels (and those of its time-shuffled events)."""
+
+    t_s: float
+    vox: np.ndarray
+    gt: np.ndarray  # depth on the model grid
+    shuffled: np.ndarray | None = None
+
+
+def shuffle_time(events: Events, rng: np.random.Generator) -> Events:
+    """``events`` with their timestamps dealt out at random among them: every event keeps its pixel
+    and polarity and the window its timestamps, only the time order is lost (the voxel grid's sum
+    over bins is unchanged)."""
+    perm = rng.permutation(len(events))
+    return Events(events.x[perm], events.y[perm], events.t, events.p[perm], events.width, events.height)
+
+
+def windows_with_truth(rec: Recording, vox: Voxelizer, min_events: int,
+                       shuffle_seed: int | None = None) -> Iterator[TruthWindow]:
+    """Every window with ground-truth depth; with ``shuffle_seed`` also its time-shuffled voxels."""
     for w in Windower(min_events=min_events).windows(rec.chunks()):
         i = nearest_depth(rec, w.t_ref_s)
         if i is not None:
             gt = rec.camera.sample_raw(rec.groundtruth.load_depth(i), vox.grid)
-            yield w.t_ref_s, vox(w.events, w.t0_us, w.dt_us), gt
+            shuffled = None
+            if shuffle_seed is not None:
+                rng = np.random.default_rng([shuffle_seed, w.index])
+                shuffled = vox(shuffle_time(w.events, rng), w.t0_us, w.dt_us)
+            yield TruthWindow(w.t_ref_s, vox(w.events, w.t0_us, w.dt_us), gt, shuffled)
 
 
 def evaluate_pairs(predictor, rec: Recording, spec: PairSpec = PairSpec()) -> dict[str, Any]:
-    """Two-view depth and relative-pose errors of ``predictor`` on ``rec`` (see module docstring)."""
+    """Two-view depth and relative-pose errors of ``predictor`` on ``rec`` (see module docstring),
+    with ``spec.layout`` also the :func:`layout_test` on the same pairs."""
     from .mapping import geometry
 
     noise = geometry.PairNoise(min_conf=1.0)  # every pixel, weighted by confidence (as the pipeline)
@@ -128,33 +156,31 @@ def evaluate_pairs(predictor, rec: Recording, spec: PairSpec = PairSpec()) -> di
     _require(rec, "poses")
     mc = predictor.config
     vox = Voxelizer(rec.camera, bins=mc.bins, size=(mc.width, mc.height))
-    wins = list(windows_with_truth(rec, vox, spec.min_events))
+    wins = list(windows_with_truth(rec, vox, spec.min_events, spec.shuffle_seed if spec.layout else None))
     if len(wins) < 2:
         raise InputError(rec.path, f"only {len(wins)} windows with ground-truth depth")
-    T_w = poses.interpolate(rec.groundtruth.poses, [w[0] for w in wins])
+    T_w = poses.interpolate(rec.groundtruth.poses, [w.t_s for w in wins])
+    pairs = [(a, a + gap) for a in range(0, len(wins), spec.stride) for gap in spec.gaps if a + gap < len(wins)]
     depth, const, rel, examples = [], [], [], []
-    for a in range(0, len(wins), spec.stride):
-        for gap in spec.gaps:
-            b = a + gap
-            if b >= len(wins):
-                continue
-            p = predictor.predict(wins[a][1], wins[b][1]).numpy()
-            gt = wins[a][2]
-            depth.append(metrics.depth_metrics(p["depth1"][0], gt))
-            const.append(metrics.constant_depth_metrics(gt))
-            ab = geometry.PairOutput(p["pts1"][0], p["conf1"][0], p["pts2_in_1"][0], p["conf2_in_1"][0])
-            ba = geometry.PairOutput(p["pts2"][0], p["conf2"][0], p["pts1_in_2"][0], p["conf1_in_2"][0])
-            T_12 = np.linalg.inv(T_w[a]) @ T_w[b]
-            try:
-                S = geometry.relative_sim3(ab, ba, noise).S
-                T_pred = np.eye(4)
-                T_pred[:3, :3], T_pred[:3, 3] = S.R, S.t
-                still = metrics.relative_pose_errors(np.eye(4), T_12)["rot_deg"]  # predicting no rotation
-                rel.append(metrics.relative_pose_errors(T_pred, T_12) | {"gap": gap, "rot_deg_identity": still})
-            except ValueError:
-                pass
-            if gap == spec.gaps[0] and len(examples) < 3 and a % (4 * spec.stride) == 0:
-                examples.append((wins[a][0], gt, p["depth1"][0]))
+    for a, b in pairs:
+        p = predictor.predict(wins[a].vox, wins[b].vox).numpy()
+        gt = wins[a].gt
+        depth.append(metrics.depth_metrics(p["depth1"][0], gt))
+        const.append(metrics.constant_depth_metrics(gt))
+        ab = geometry.PairOutput(p["pts1"][0], p["conf1"][0], p["pts2_in_1"][0], p["conf2_in_1"][0])
+        ba = geometry.PairOutput(p["pts2"][0], p["conf2"][0], p["pts1_in_2"][0], p["conf1_in_2"][0])
+        T_12 = np.linalg.inv(T_w[a]) @ T_w[b]
+        gap = b - a
+        try:
+            S = geometry.relative_sim3(ab, ba, noise).S
+            T_pred = np.eye(4)
+            T_pred[:3, :3], T_pred[:3, 3] = S.R, S.t
+            still = metrics.relative_pose_errors(np.eye(4), T_12)["rot_deg"]  # predicting no rotation
+            rel.append(metrics.relative_pose_errors(T_pred, T_12) | {"gap": gap, "rot_deg_identity": still})
+        except ValueError:
+            pass
+        if gap == spec.gaps[0] and len(examples) < 3 and a % (4 * spec.stride) == 0:
+            examples.append((wins[a].t_s, gt, p["depth1"][0]))
     out = {
         "pairs": len(depth),
         "depth": metrics.mean_metrics(depth),
@@ -169,7 +195,60 @@ def evaluate_pairs(predictor, rec: Recording, spec: PairSpec = PairSpec()) -> di
             "trans_dir_deg_median": float(np.nanmedian([r["trans_dir_deg"] for r in rel])),
             "pairs": len(rel),
         }
+    if spec.layout:
+        out["layout"] = layout_test(predictor, wins, pairs)
     return out
+
+
+# --- the layout test -------------------------------------------------------------------------
+
+# image axes of a (T, H, W) voxel grid and of an (H, W) depth map turned by each transform
+FLIPS = {"flip_v": (-2,), "rot180": (-2, -1)}
+LAYOUT_INPUTS = ("upright", *FLIPS, "shuffled", "empty")
+
+
+def layout_test(predictor, wins: list[TruthWindow], pairs: list[tuple[int, int]]) -> dict[str, float]:
+    """View-1 depth of the same pairs under inputs that tell geometry from a learned layout.
+
+    ``flip_v`` (both windows flipped upside down) and ``rot180`` (turned half a circle): the
+    prediction is turned back before scoring, so a model that reads depth from the events keeps
+    its AbsRel and one that paints the training scenes' layout loses it. ``shuffled``: each
+    window's event timestamps dealt out at random among its events (:func:`shuffle_time`).
+    ``empty``: all-zero voxels, so what remains is the layout the model paints with no events.
+    For each, the mean over pairs of the median-scaled AbsRel (``abs_rel_<input>``) and of the
+    per-frame Pearson correlation of log predicted and log true depth (``log_corr_<input>``),
+    beside the constant-depth predictor's AbsRel on the same frames.
+    """
+    if wins[0].shuffled is None:
+        raise ValueError("layout_test needs windows with their time-shuffled voxels (windows_with_truth shuffle_seed)")
+    empty = predictor.predict(np.zeros_like(wins[0].vox), np.zeros_like(wins[0].vox)).numpy()["depth1"][0]
+    scores: dict[str, list[dict[str, float]]] = {name: [] for name in LAYOUT_INPUTS}
+    const = []
+    for a, b in pairs:
+        gt = wins[a].gt
+        inputs = {"upright": (wins[a].vox, wins[b].vox, ()), "shuffled": (wins[a].shuffled, wins[b].shuffled, ())}
+        inputs |= {name: (_turn(wins[a].vox, axes), _turn(wins[b].vox, axes), axes) for name, axes in FLIPS.items()}
+        for name, (v1, v2, axes) in inputs.items():
+            pred = _turn(predictor.predict(v1, v2).numpy()["depth1"][0], axes)  # a flip is its own inverse
+            scores[name].append(_layout_score(pred, gt))
+        scores["empty"].append(_layout_score(empty, gt))
+        const.append(metrics.constant_depth_metrics(gt)["abs_rel"])
+    out = {}
+    for name, rows in scores.items():
+        out[f"abs_rel_{name}"] = float(np.nanmean([r["abs_rel"] for r in rows]))
+        corr = [r["log_corr"] for r in rows if np.isfinite(r["log_corr"])]
+        out[f"log_corr_{name}"] = float(np.mean(corr)) if corr else float("nan")
+    out["abs_rel_constant"] = float(np.nanmean(const))
+    out["pairs"] = len(pairs)
+    return out
+
+
+def _turn(a: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:
+    return np.ascontiguousarray(np.flip(a, axes)) if axes else a
+
+
+def _layout_score(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    return {"abs_rel": metrics.depth_metrics(pred, gt)["abs_rel"], "log_corr": metrics.log_depth_correlation(pred, gt)}
 
 
 # --- reports ---------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """Evaluation metrics as the paper reports them.
 
 - Depth: AbsRel and delta<1.25 after per-frame median scaling (the DUSt3R / CUT3R monocular
-  depth protocol).
+  depth protocol); the per-frame Pearson correlation of log predicted and log true depth.
 - Camera poses: ATE and RPE through evo on TUM rows, after Sim(3) alignment (monocular scale).
 - Two-view relative pose: rotation error and translation-direction error in degrees.
 - 3D reconstruction: Accuracy, Completion and Normal Consistency between point clouds.
@@ -48,6 +48,23 @@ def depth_metrics(
 def constant_depth_metrics(gt: np.ndarray, valid: np.ndarray | None = None) -> dict[str, float]:
     """The baseline every model is judged against: a constant prediction (median-scaled)."""
     return depth_metrics(np.ones_like(np.asarray(gt, dtype=np.float64)), gt, valid)
+
+
+def log_depth_correlation(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """Pearson correlation of log predicted and log true depth over the pixels with finite, positive
+    values of both (and ``valid``): 1 for any prediction proportional to the truth (or a power of
+    it), near 0 for one unrelated to it; NaN when either map is constant there."""
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    ok = np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool)
+    if ok.sum() < 2:
+        return float("nan")
+    lp, lg = np.log(pred[ok]), np.log(gt[ok])
+    lp, lg = lp - lp.mean(), lg - lg.mean()
+    denom = np.sqrt((lp**2).sum() * (lg**2).sum())
+    return float((lp * lg).sum() / denom) if denom > 0 else float("nan")
 
 
 def mean_metrics(rows: list[dict[str, float]]) -> dict[str, float]:

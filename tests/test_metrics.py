@@ -120,3 +120,13 @@ def test_non_positive_predictions_count_as_errors_and_constant_baseline_is_the_m
     assert bad["pixels"] == 4 and bad["abs_rel"] == pytest.approx((1 - 1e-6 / 4) / 4)
     const = metrics.constant_depth_metrics(gt)
     assert const["abs_rel"] == pytest.approx(np.mean(np.abs(np.median(gt) - gt) / gt))
+
+
+def test_log_depth_correlation_ignores_scale_and_power_and_sees_inversion():
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(1, 10, (12, 16))
+    gt[0, 0] = np.nan  # not scored
+    assert metrics.log_depth_correlation(3 * gt**2, gt) == pytest.approx(1.0)
+    assert metrics.log_depth_correlation(1 / gt, gt) == pytest.approx(-1.0)
+    assert abs(metrics.log_depth_correlation(rng.uniform(1, 10, gt.shape), gt)) < 0.2
+    assert np.isnan(metrics.log_depth_correlation(np.ones_like(gt), gt))  # a constant orders nothing

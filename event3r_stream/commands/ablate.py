@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
             if not (report / "report.json").is_file():
                 with open(args.out / "logs" / f"{v.name}.eval.log", "a") as fh:
                     subprocess.run([sys.executable, "-m", "event3r_stream", "eval-model", str(val), "--checkpoint",
-                                    str(args.out / v.name / "model.pt"), "--out", str(report)],
+                                    str(args.out / v.name / "model.pt"), "--out", str(report), "--no-layout-test"],
                                    stdout=fh, stderr=subprocess.STDOUT, check=True)
             return json.loads((report / "report.json").read_text())["mean"]
 
