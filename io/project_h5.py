@@ -3,7 +3,8 @@
 Layout (ARCHITECTURE.md, documented in docs/formats.md): ``events/{x,y,t,p}``, ``ms_to_idx``
 (``ms_to_idx[i]`` is the first event with ``t >= t_offset_us + 1000 i``, attribute
 ``t_offset_us``; the last entry is the event count), ``calibration/{K,dist,resolution}``
-(attribute ``model``), optional ``groundtruth/{poses,depth,depth_t}``.
+(attribute ``model``), optional ``groundtruth/{poses,depth,depth_t,imu_bias}``, optional
+``imu/{t,acc,gyro}`` with ``calibration/{T_cam_imu,imu_time_offset_us}``.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import InputError
 from ..events import P_DTYPE, T_DTYPE, X_DTYPE, Events
+from ..imu import ImuCalibration, ImuSamples
 from .files import commit, temp_sibling
 from .h5_events import H5ColumnsRecording, is_h5_with, open_h5, read_h5, require
 from .recording import GroundTruth
@@ -59,6 +61,25 @@ class ProjectH5Recording(H5ColumnsRecording):
             self.rectify_map = read_h5(self.path, "/calibration/rectify_map", lambda: f["calibration/rectify_map"][()])
         self.camera_guessed = bool(f["calibration"].attrs.get("guessed", False))
         self.groundtruth = read_h5(self.path, "/groundtruth", self._groundtruth)
+        self.imu_calibration = read_h5(self.path, "/calibration", self._imu_calibration)
+        self._imu: ImuSamples | None = None
+
+    def _imu_calibration(self) -> ImuCalibration:
+        f = self._file
+        T = f["calibration/T_cam_imu"][()] if "calibration/T_cam_imu" in f else np.eye(4)
+        if np.shape(T) != (4, 4) or not np.isfinite(T).all():
+            raise InputError(self.path, f"T_cam_imu has shape {np.shape(T)} or is not finite, expected a (4, 4) matrix",
+                             "/calibration/T_cam_imu")
+        offset = int(f["calibration/imu_time_offset_us"][()]) if "calibration/imu_time_offset_us" in f else 0
+        return ImuCalibration(T, offset)
+
+    def imu_raw(self) -> ImuSamples | None:
+        if self._imu is None and "imu" in self._file:
+            require(self._file, self.path, "imu/t", "imu/acc", "imu/gyro")
+            g = self._file["imu"]
+            cols = read_h5(self.path, "/imu", lambda: (g["t"][()], g["acc"][()], g["gyro"][()]))
+            self._imu = ImuSamples.checked(*cols, source=str(self.path), place=lambda i: f"/imu sample {i}")
+        return self._imu
 
     @classmethod
     def sniff(cls, path: Path) -> bool:
@@ -90,6 +111,11 @@ class ProjectH5Recording(H5ColumnsRecording):
             gt.depth_t = f["groundtruth/depth_t"][()]
             depth = f["groundtruth/depth"]
             gt.load_depth = lambda i: read_h5(self.path, f"/groundtruth/depth[{i}]", lambda: depth[i])
+        if "groundtruth/imu_bias" in f:
+            bias = f["groundtruth/imu_bias"][()]
+            if bias.ndim != 2 or bias.shape[1] != 6:
+                raise InputError(self.path, f"imu_bias has shape {bias.shape}, expected (N, 6)", "/groundtruth/imu_bias")
+            gt.imu_bias = bias
         return gt
 
 
@@ -167,6 +193,32 @@ class ProjectH5Writer:
             raise ValueError(f"poses must be (N, 8) TUM rows, got {poses.shape}")
         self._file.require_group("groundtruth")["poses"] = poses
 
+    def set_imu(self, samples: ImuSamples, calibration: ImuCalibration | None = None,
+                bias: np.ndarray | None = None) -> None:
+        """IMU samples (stamps as the sensor gave them), their calibration, and the true biases
+        ``(N, 6)`` per sample when known (the simulator)."""
+        g = self._file.require_group("imu")
+        for name in ("t", "acc", "gyro"):
+            if name in g:
+                del g[name]
+        g["t"] = samples.t.astype(np.int64)
+        g["acc"] = samples.acc.astype(np.float32)
+        g["gyro"] = samples.gyro.astype(np.float32)
+        calibration = calibration or ImuCalibration()
+        cal = self._file["calibration"]
+        for name, value in (("T_cam_imu", calibration.T_cam_imu), ("imu_time_offset_us", np.int64(calibration.time_offset_us))):
+            if name in cal:
+                del cal[name]
+            cal[name] = value
+        if bias is not None:
+            bias = np.asarray(bias, dtype=np.float64)
+            if bias.shape != (len(samples), 6):
+                raise ValueError(f"imu_bias must be ({len(samples)}, 6), got {bias.shape}")
+            gt = self._file.require_group("groundtruth")
+            if "imu_bias" in gt:
+                del gt["imu_bias"]
+            gt["imu_bias"] = bias
+
     def add_depth(self, t_s: float, depth: np.ndarray) -> None:
         """Append one ground-truth depth map ``(H, W)`` (metres) at time ``t_s`` seconds."""
         g = self._file.require_group("groundtruth")
@@ -213,10 +265,14 @@ def write_project_h5(
     poses: np.ndarray | None = None,
     depth: np.ndarray | None = None,
     depth_t: np.ndarray | None = None,
+    imu: ImuSamples | None = None,
+    imu_calibration: ImuCalibration | None = None,
 ) -> Path:
     """Write a whole recording held in memory (tests, small simulations)."""
     with ProjectH5Writer(path, camera) as w:
         w.append(events)
+        if imu is not None:
+            w.set_imu(imu, imu_calibration)
         if poses is not None:
             w.set_poses(poses)
         if depth is not None:

@@ -19,6 +19,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import InputError
 from ..events import Events
+from ..imu import ImuCalibration, ImuSamples
 
 DEFAULT_CHUNK_EVENTS = 1 << 20
 
@@ -30,20 +31,24 @@ class GroundTruth:
     ``poses``: ``(N, 8)`` TUM rows ``t tx ty tz qx qy qz qw`` (t in seconds, camera-to-world).
     ``depth_t``: ``(M,)`` seconds; ``load_depth(i)`` reads depth map ``i`` ``(H, W)`` float32
     (metres, 0 or NaN where unknown) so that a long sequence is never loaded whole.
+    ``imu_bias``: ``(N, 6)`` true IMU biases ``[acc m/s^2, gyro rad/s]`` per IMU sample (simulator).
     """
 
     poses: np.ndarray | None = None
     depth_t: np.ndarray | None = None
     load_depth: Callable[[int], np.ndarray] | None = None
+    imu_bias: np.ndarray | None = None
 
     @property
     def kinds(self) -> list[str]:
-        """Names of what exists: ``poses``, ``depth``."""
+        """Names of what exists: ``poses``, ``depth``, ``imu_bias``."""
         out = []
         if self.poses is not None and len(self.poses):
             out.append("poses")
         if self.depth_t is not None and len(self.depth_t) and self.load_depth is not None:
             out.append("depth")
+        if self.imu_bias is not None and len(self.imu_bias):
+            out.append("imu_bias")
         return out
 
 
@@ -54,10 +59,13 @@ class Recording(abc.ABC):
     ``(H, W, 2)`` float32 table of the rectified ``(u, v)`` of every sensor pixel (DSEC ships
     one) that replaces the camera's own undistortion in :class:`~event3r_stream.voxel.Voxelizer`.
     ``check_order`` is cleared by ``open_recording`` when the caller asked for sorting.
+    ``imu_calibration`` is the camera-IMU extrinsic and time offset (identity and 0 unless the
+    format or the user gives them); formats with an IMU stream override :meth:`imu_raw`.
     """
 
     format: ClassVar[str]
     suffixes: ClassVar[tuple[str, ...]] = ()
+    options: ClassVar[tuple[str, ...]] = ()  # keyword options the constructor takes (ROS bags: topics)
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -66,6 +74,16 @@ class Recording(abc.ABC):
         self.rectify_map: np.ndarray | None = None
         self.camera_guessed = False  # True when ``camera`` is a placeholder written by ``convert``
         self.check_order = True
+        self.imu_calibration = ImuCalibration()
+
+    def imu(self) -> ImuSamples | None:
+        """The IMU samples in the events' time base (the calibration's time offset added), or None."""
+        raw = self.imu_raw()
+        return None if raw is None else raw.shifted(self.imu_calibration.time_offset_us)
+
+    def imu_raw(self) -> ImuSamples | None:
+        """The IMU samples with the stamps the file stores (None: the format or file has no IMU)."""
+        return None
 
     @classmethod
     @abc.abstractmethod
@@ -254,12 +272,19 @@ class MemoryRecording(Recording):
     format = "memory"
 
     def __init__(self, events: Events, path: str | Path = "<memory>", camera: Camera | None = None,
-                 groundtruth: GroundTruth | None = None, rectify_map: np.ndarray | None = None):
+                 groundtruth: GroundTruth | None = None, rectify_map: np.ndarray | None = None,
+                 imu: ImuSamples | None = None, imu_calibration: ImuCalibration | None = None):
+        """``imu``: samples with their raw stamps (``imu_calibration``'s offset is added on read)."""
         super().__init__(path)
         self.events = events
         self.camera = camera
         self.groundtruth = groundtruth or GroundTruth()
         self.rectify_map = rectify_map
+        self._imu = imu
+        self.imu_calibration = imu_calibration or ImuCalibration()
+
+    def imu_raw(self) -> ImuSamples | None:
+        return self._imu
 
     @classmethod
     def sniff(cls, path: Path) -> bool:
@@ -294,6 +319,7 @@ def sorted_copy(recording: Recording) -> MemoryRecording:
     if len(events) > 1 and bool(np.any(events.t[1:] < events.t[:-1])):
         warnings.warn(f"{recording.path}: timestamps were not sorted; sorted them in memory", stacklevel=2)
         events = events.sorted()
-    out = MemoryRecording(events, recording.path, recording.camera, recording.groundtruth, recording.rectify_map)
+    out = MemoryRecording(events, recording.path, recording.camera, recording.groundtruth, recording.rectify_map,
+                          recording.imu_raw(), recording.imu_calibration)
     recording.close()
     return out

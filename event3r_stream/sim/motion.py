@@ -73,7 +73,8 @@ class Trajectory:
         grid = np.linspace(0.0, self.duration, _WARP_STEPS + 1)
         speed = self._speed(grid)
         cum = np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) / 2 * np.diff(grid))])
-        self._warp_t, self._warp_s = grid, cum / max(cum[-1], 1e-12)
+        self._warp_s_total = max(float(cum[-1]), 1e-12)  # seconds of full-speed motion
+        self._warp_t, self._warp_s = grid, cum / self._warp_s_total
 
     def _speed(self, t: np.ndarray) -> np.ndarray:
         """1 while moving, 0 during pauses, raised-cosine ramps of ``_RAMP_S`` around them."""
@@ -91,16 +92,38 @@ class Trajectory:
         waves = self._amp[None] * np.sin(2 * np.pi * self._freq[None] * t[:, None, None] + self._phase[None])
         return waves.sum(axis=2)  # (N, 6)
 
+    def progress_rate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """First and second time derivatives of :meth:`progress` at ``t`` (per s, per s^2).
+
+        Exact from the speed profile (``progress`` itself interpolates its integral on a grid), for
+        the IMU's derivatives of the poses.
+        """
+        t = np.asarray(t, dtype=np.float64)
+        total = self._warp_s_total
+        h = 1e-5
+        rate = self._speed(t) / total
+        accel = (self._speed(t + h) - self._speed(t - h)) / (2 * h) / total
+        return rate, accel
+
     def poses(self, t: np.ndarray | float) -> np.ndarray:
         """``(N, 4, 4)`` camera-to-world matrices at times ``t`` (seconds; clamped to the duration)."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        s = np.clip(self.progress(t), 0.0, 1.0)
-        pos = self._pos(s)
+        return self.poses_at(np.clip(self.progress(t), 0.0, 1.0), t)
+
+    def poses_at(self, s: np.ndarray, t: np.ndarray, extrapolate: bool = False) -> np.ndarray:
+        """``(N, 4, 4)`` poses at path fraction ``s`` and shake time ``t`` (seconds).
+
+        :meth:`poses` is ``poses_at(progress(t), t)``; the two arguments apart let the IMU
+        differentiate along the path and in time separately. ``extrapolate`` continues the
+        splines' end pieces past ``s`` in ``[0, 1]`` (for derivatives at the ends).
+        """
+        s, t = np.asarray(s, dtype=np.float64), np.asarray(t, dtype=np.float64)
+        pos = self._pos(s, extrapolate=extrapolate)
         if self._tgt is not None:
-            base = look_at(self._tgt(s) - pos)
+            base = look_at(self._tgt(s, extrapolate=extrapolate) - pos)
         else:
             base = np.broadcast_to(self.base_rotation, (len(t), 3, 3))
-        angles = np.zeros((len(t), 3)) if self._ang is None else self._ang(s)
+        angles = np.zeros((len(t), 3)) if self._ang is None else self._ang(s, extrapolate=extrapolate)
         if self.shake_pos or self.shake_rot:
             shake = self._shake(t)
             pos = pos + self.shake_pos * shake[:, :3]
