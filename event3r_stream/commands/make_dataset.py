@@ -19,6 +19,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--per-shard", type=int, default=4, help="sequences per shard file (default 4)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--compile", action="store_true", help="torch.compile the renderer in each worker")
+    p.add_argument("--upright", action="store_true",
+                   help="an upright camera and objects on the floor (the shipped model's data) instead of "
+                        "a camera rolled over the whole circle and pitched up and down")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -30,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     from ..sim.shards import make_dataset
 
     info = make_dataset(args.out, args.sequences, args.seed, args.per_shard, args.windows, args.stride,
-                        args.jobs, args.compile)
+                        args.jobs, args.compile, upright=args.upright)
     secs = sum(s["seconds"] for s in info["shards"])
     rate = info["windows"] / secs if secs else 0.0
     print(f"{args.out}: {info['sequences']} sequences, {info['windows']} windows in {len(info['shards'])} shards "

@@ -26,6 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=Path, default=Path("runs/default"), help="folder of the two training runs")
     p.add_argument("--sequences", type=int, default=328, help="training sequences to simulate (default 328)")
     p.add_argument("--seed", type=int, default=0, help="data seed (default 0)")
+    p.add_argument("--upright", action="store_true",
+                   help="training data with an upright camera (make-dataset --upright: the shipped model's data)")
     p.add_argument("--pretrain-minutes", type=float, default=10.0)
     p.add_argument("--finetune-minutes", type=float, default=60.0)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
@@ -54,7 +56,7 @@ def _stage(args: argparse.Namespace, stage: str, minutes: float, init: Path | No
 
 def run(args: argparse.Namespace) -> int:
     _call(["make-dataset", "--out", str(args.data / "train"), "--sequences", str(args.sequences),
-           "--seed", str(args.seed)])
+           "--seed", str(args.seed), *(["--upright"] if args.upright else [])])
     _call(["simulate", "--validation-set", str(args.data / "val")])
     pre = _stage(args, "pretrain", args.pretrain_minutes, None)
     fine = _stage(args, "finetune", args.finetune_minutes, pre)
@@ -67,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
 
         steps = {"pretrain": load_checkpoint(pre)["step"], "finetune": load_checkpoint(fine)["step"],
                  "finetune_run": load_checkpoint(args.runs / "finetune" / "model.pt")["step"]}
-        info = {"data": {"sequences": args.sequences, "seed": args.seed}, "steps": steps,
+        data = {"sequences": args.sequences, "seed": args.seed, "orientation": "upright" if args.upright else "free"}
+        info = {"data": data, "steps": steps,
                 "minutes": {"pretrain": args.pretrain_minutes, "finetune": args.finetune_minutes},
                 "validation": validation, "recipe": "event3r-stream train-default"}
         print(f"shipped {ship_checkpoint(fine, 'tiny', info=info)}")

@@ -144,12 +144,12 @@ def shard_seeds(seed: int, shard: int, per_shard: int) -> list[int]:
 
 
 def _make_shard(job: tuple) -> dict:
-    path, seed, shard, per_shard, windows, stride, duration, compile = job
+    path, seed, shard, per_shard, windows, stride, duration, compile, upright = job
     torch.set_num_threads(1)
     start = time.perf_counter()
     banks = []
     for i, s in enumerate(shard_seeds(seed, shard, per_shard)):
-        spec = random_spec(s, duration)
+        spec = random_spec(s, duration, upright=upright)
         bank = simulate_bank(spec, windows, stride, compile=compile)
         bank.name = f"seq_{shard:05d}_{i:02d}"
         banks.append(bank)
@@ -159,8 +159,12 @@ def _make_shard(job: tuple) -> dict:
 
 
 def make_dataset(out: str | Path, sequences: int, seed: int = 0, per_shard: int = 4, windows: int = 16,
-                 stride_s: float = 0.1, jobs: int = 2, compile: bool = False, progress: bool = True) -> dict:
-    """Simulate ``sequences`` random sequences into shards under ``out``; resumes finished shards."""
+                 stride_s: float = 0.1, jobs: int = 2, compile: bool = False, progress: bool = True,
+                 upright: bool = False) -> dict:
+    """Simulate ``sequences`` random sequences into shards under ``out``; resumes finished shards.
+
+    ``upright``: the earlier draws (an upright camera, objects on the floor) instead of a camera
+    rolled over the whole circle and pitched up and down (:func:`~.catalogue.random_spec`)."""
     from concurrent.futures import ProcessPoolExecutor
     import multiprocessing as mp
 
@@ -172,14 +176,17 @@ def make_dataset(out: str | Path, sequences: int, seed: int = 0, per_shard: int 
     manifest_path = out / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
     params = {"format": FORMAT, "seed": seed, "per_shard": per_shard, "windows": windows, "stride_s": stride_s,
-              "window_s": WINDOW_S, "bins": BINS, "size": list(MODEL_SIZE)}
+              "window_s": WINDOW_S, "bins": BINS, "size": list(MODEL_SIZE),
+              "orientation": "upright" if upright else "free"}
+    if "params" in manifest:  # folders made before the orientation was drawn hold upright sequences
+        manifest["params"].setdefault("orientation", "upright")
     if manifest and manifest.get("params") != params:
         from ..errors import InputError
 
         raise InputError(manifest_path, f"made with other settings {manifest.get('params')}; use another --out")
     done = {s["shard"]: s for s in manifest.get("shards", []) if (out / s["file"]).exists()}
     n_shards = int(np.ceil(sequences / per_shard))
-    todo = [(out / f"shard_{k:05d}.h5", seed, k, per_shard, windows, stride_s, duration, compile)
+    todo = [(out / f"shard_{k:05d}.h5", seed, k, per_shard, windows, stride_s, duration, compile, upright)
             for k in range(n_shards) if k not in done]
     bar = tqdm(total=n_shards * per_shard, initial=len(done) * per_shard, unit="seq", desc="make-dataset",
                disable=not progress)
