@@ -12,6 +12,7 @@ from ..camera import Camera
 from ..io import Recording, open_recording
 from ..io.project_h5 import ProjectH5Writer
 from ..io.recording import IndexedRecording
+from ..io.rosbag import add_topic_arguments, topic_options
 
 HELP = "convert a recording to the project HDF5 format (streaming, atomic, with ground truth)"
 
@@ -24,6 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--chunk", type=int, default=1 << 20, metavar="N", help="events per chunk (default 1M)")
     p.add_argument("--compression", choices=("gzip", "lzf"), help="compress the event datasets")
     p.add_argument("--quiet", action="store_true", help="no progress bar (it shows only on a terminal anyway)")
+    add_topic_arguments(p)
 
 
 def convert(rec: Recording, output: str | Path, chunk: int = 1 << 20, compression: str | None = None,
@@ -50,7 +52,7 @@ def convert(rec: Recording, output: str | Path, chunk: int = 1 << 20, compressio
 
 
 def run(args: argparse.Namespace) -> int:
-    with open_recording(args.input, args.format, sort=args.sort) as rec:
+    with open_recording(args.input, args.format, sort=args.sort, **topic_options(args)) as rec:
         out = convert(rec, args.output, args.chunk, args.compression, progress=not args.quiet)
         if rec.camera is None:
             print(f"note: {args.input} carries no calibration; wrote a 60-degree pinhole placeholder "

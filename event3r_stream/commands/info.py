@@ -10,6 +10,7 @@ from typing import Any
 from tqdm import tqdm
 
 from ..io import Recording, open_recording
+from ..io.rosbag import RosbagRecording, add_topic_arguments, topic_options
 
 HELP = "print a recording's sensor size, duration, event count, event rate, time range and ground truth"
 
@@ -21,6 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.add_argument("--quick", action="store_true",
                    help="trust the file's index instead of reading (and so checking) every event")
+    add_topic_arguments(p)
 
 
 def scan(rec: Recording, progress: bool = False) -> tuple[int, int | None, int | None]:
@@ -60,6 +62,9 @@ def describe(rec: Recording, full: bool = True, progress: bool = False) -> dict[
         "poses": 0 if gt.poses is None else len(gt.poses),
         "depth": 0 if "depth" not in gt.kinds else len(gt.depth_t),  # type: ignore[arg-type]
     }
+    if isinstance(rec, RosbagRecording):
+        out["topics"] = [{"topic": t.name, "type": t.msgtype, "messages": t.count, "read_as": t.use}
+                         for t in rec.topics]
     return out
 
 
@@ -80,11 +85,15 @@ def format_text(d: dict[str, Any]) -> str:
     gt = d["groundtruth"]
     kinds = [f"{gt['poses']} poses"] * bool(gt["poses"]) + [f"{gt['depth']} depth maps"] * bool(gt["depth"])
     lines.append(f"ground truth: {', '.join(kinds) if kinds else 'none'}")
+    if "topics" in d:
+        lines.append("topics:")
+        lines += [f"  {t['topic']}  {t['type']}  {t['messages']} messages  "
+                  f"{'read (' + t['read_as'] + ')' if t['read_as'] else 'not read'}" for t in d["topics"]]
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
-    with open_recording(args.file, args.format, sort=args.sort) as rec:
+    with open_recording(args.file, args.format, sort=args.sort, **topic_options(args)) as rec:
         d = describe(rec, full=not args.quick, progress=True)
     print(json.dumps(d) if args.json else format_text(d))
     return 0

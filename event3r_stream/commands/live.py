@@ -9,6 +9,7 @@ import time
 from ..camera import Camera
 from ..errors import InputError
 from ..io import open_recording
+from ..io.rosbag import add_topic_arguments, topic_options
 from ..io.transport import EventSubscriber, open_session, session_config
 from ..assembly import load_model, warm_up
 from ._pipeline import WARMING_UP, add_pipeline_arguments, ended_state, execute, final_status, pipeline_config
@@ -22,6 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a recording whose calibration to use (default: a 60-degree pinhole guess)")
     p.add_argument("--wait", type=float, default=0.0, metavar="S",
                    help="give up if no packet arrives within S seconds (default: wait forever)")
+    add_topic_arguments(p)  # of the --calibration recording
     add_pipeline_arguments(p)
 
 
@@ -36,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
             warm_up(cfg, predictor)
             sub = EventSubscriber(session, args.run, key=args.events_key)
             first = _first_packet(sub, args.wait)
-            camera = _camera(args.calibration, first.sensor_size)
+            camera = _camera(args.calibration, first.sensor_size, topic_options(args))
         except BaseException as exc:
             final_status(session, args, ended_state(exc))
             raise
@@ -66,10 +68,10 @@ def _first_packet(sub: EventSubscriber, wait_s: float):
             raise InputError(sub.key, "no event packet arrived")
 
 
-def _camera(calibration: str | None, sensor_size: tuple[int, int]) -> Camera:
+def _camera(calibration: str | None, sensor_size: tuple[int, int], options: dict[str, str]) -> Camera:
     if calibration is None:
         return Camera.default_for(*sensor_size)
-    with open_recording(calibration) as rec:
+    with open_recording(calibration, **options) as rec:
         if rec.camera is None:
             raise InputError(calibration, "holds no calibration")
         if (rec.camera.width, rec.camera.height) != tuple(sensor_size):

@@ -18,6 +18,7 @@ from tqdm import tqdm
 from ..errors import InputError
 from ..events import Events
 from ..io import open_recording
+from ..io.rosbag import add_topic_arguments, topic_options
 from ..io.transport import CLIENT, EventPublisher, add_zenoh_arguments, open_session, session_config
 
 HELP = "replay an event recording onto event3r/<run>/events at real-time speed (drives live mode)"
@@ -34,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--events-key", metavar="KEY", help="publish here instead of event3r/<run>/events")
     p.add_argument("--wait-subscriber", type=float, default=5.0, metavar="S",
                    help="wait up to S seconds for a subscriber before starting")
+    add_topic_arguments(p)
     add_zenoh_arguments(p, role=CLIENT)
 
 
@@ -42,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--speed", f"{args.speed} is not a speed (>= 0)")
     if args.packet_ms <= 0 or args.max_packet_events <= 0:
         raise InputError("--packet-ms", "packet size must be positive")
-    with open_recording(args.file, args.format) as rec:
+    with open_recording(args.file, args.format, **topic_options(args)) as rec:
         t_first, t_last = rec.time_range()
         width, height = rec.sensor_size
         session = open_session(session_config(args))
