@@ -16,8 +16,9 @@ from typing import Iterator
 import numpy as np
 
 from ..camera import Camera
-from ..errors import InputError
+from ..errors import InputError, first_line
 from .recording import GroundTruth, StreamedRecording, require_nonempty_file
+from .files import ZIP_ERRORS
 from .text_events import iter_text_blocks, looks_like_event_text
 from .tum import read_tum
 
@@ -69,8 +70,8 @@ class EcdRecording(StreamedRecording):
                     member = next((n for n in names if Path(n).name == "events.txt"), names[0])
                     with zf.open(member) as fh:
                         yield from iter_text_blocks(fh, f"{self.events_file}:{member}")
-            except (zipfile.BadZipFile, EOFError, OSError) as exc:
-                raise InputError(self.events_file, f"damaged zip archive ({exc})") from None
+            except ZIP_ERRORS as exc:
+                raise InputError(self.events_file, f"damaged zip archive ({first_line(exc)})") from None
         else:
             with open(self.events_file, "rb") as fh:
                 yield from iter_text_blocks(fh, str(self.events_file))

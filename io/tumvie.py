@@ -17,7 +17,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import InputError
-from .h5_events import H5ColumnsRecording, is_h5_with, open_h5
+from .h5_events import H5_ERRORS, H5ColumnsRecording, h5_guard, is_h5_with, open_h5
 from .project_h5 import FORMAT as PROJECT_FORMAT
 from .recording import GroundTruth
 from .tum import read_tum
@@ -34,22 +34,22 @@ class TumVieRecording(H5ColumnsRecording):
     def __init__(self, path: str | Path):
         super().__init__(path)
         self._file = open_h5(self.path)
-        try:
+        with h5_guard(self):
             self._open_columns("events", "ms_to_idx")
             self.camera = load_calibration(self.path)
             mocap = self.path.with_name("mocap_data.txt")
             if mocap.is_file():
                 self.groundtruth = GroundTruth(poses=read_tum(mocap, t_scale=1e-6))
-        except BaseException:
-            self.close()
-            raise
 
     @classmethod
     def sniff(cls, path: Path) -> bool:
         if not is_h5_with(path, "events/x", "events/y", "events/t", "events/p"):
             return False
-        with h5py.File(path, "r") as f:
-            return "t_offset" not in f and f.attrs.get("format") != PROJECT_FORMAT
+        try:
+            with h5py.File(path, "r") as f:
+                return "t_offset" not in f and f.attrs.get("format") != PROJECT_FORMAT
+        except H5_ERRORS:
+            return False
 
     @property
     def sensor_size(self) -> tuple[int, int]:
