@@ -88,7 +88,7 @@ def format_text(d: dict[str, Any]) -> str:
     if "topics" in d:
         lines.append("topics:")
         lines += [f"  {t['topic']}  {t['type']}  {t['messages']} messages  "
-                  f"{'read (' + t['read_as'] + ')' if t['read_as'] else 'not read'}" for t in d["topics"]]
+                  f"{'read as ' + t['read_as'] if t['read_as'] else 'not read'}" for t in d["topics"]]
     return "\n".join(lines)
 
 
