@@ -15,7 +15,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check "$(TORCH_SPEC)"
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e ".[formats,eval,ros,viewer,test]"
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e ".[formats,eval,ros,viewer,test,camera]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -1,7 +1,9 @@
 """ECD / rpg event folders: ``events.txt`` (or ``events.zip``), ``calib.txt``, ``groundtruth.txt``.
 
 ``events.txt``: one event a line, ``t_seconds x y p(0/1)``. ``calib.txt``: ``fx fy cx cy k1 k2
-p1 p2 k3`` (radtan). ``groundtruth.txt``: TUM rows. The sensor is the DAVIS240C (240x180)
+p1 p2 k3`` (radtan). ``groundtruth.txt``: TUM rows. ``imu.txt``: ``t_seconds ax ay az gx gy gz``
+(m/s^2, rad/s; no camera-IMU extrinsic or offset in the format: identity and 0 unless given).
+The sensor is the DAVIS240C (240x180)
 unless ``images/`` holds a PNG of another size. The path may be the folder, its
 ``events.txt`` / ``events.zip``, or any text file of such lines.
 """
@@ -16,9 +18,10 @@ from typing import Iterator
 import numpy as np
 
 from ..camera import Camera
-from ..errors import InputError, first_line
+from ..errors import InputError
+from ..imu import ImuSamples
+from .imu_text import read_imu_text
 from .recording import GroundTruth, StreamedRecording, require_nonempty_file
-from .files import ZIP_ERRORS
 from .text_events import iter_text_blocks, looks_like_event_text
 from .tum import read_tum
 
@@ -44,6 +47,14 @@ class EcdRecording(StreamedRecording):
         gt = folder / "groundtruth.txt"
         if gt.is_file():
             self.groundtruth = GroundTruth(poses=read_tum(gt))
+        self._imu_file = folder / "imu.txt"
+        self._imu: ImuSamples | None = None
+
+    def imu_raw(self) -> ImuSamples | None:
+        if self._imu is None and self._imu_file.is_file():
+            self._imu = read_imu_text(self._imu_file, t_scale_us=1e6, gyro_first=False)
+        return self._imu
+
 
     @classmethod
     def sniff(cls, path: Path) -> bool:
@@ -70,8 +81,8 @@ class EcdRecording(StreamedRecording):
                     member = next((n for n in names if Path(n).name == "events.txt"), names[0])
                     with zf.open(member) as fh:
                         yield from iter_text_blocks(fh, f"{self.events_file}:{member}")
-            except ZIP_ERRORS as exc:
-                raise InputError(self.events_file, f"damaged zip archive ({first_line(exc)})") from None
+            except (zipfile.BadZipFile, EOFError, OSError) as exc:
+                raise InputError(self.events_file, f"damaged zip archive ({exc})") from None
         else:
             with open(self.events_file, "rb") as fh:
                 yield from iter_text_blocks(fh, str(self.events_file))

@@ -4,8 +4,11 @@ Events are ``davis/left/events`` ``(N, 4)`` float64 rows ``[x, y, t_seconds, p(+
 DAVIS346 (346x260). Ground truth, when ``*_gt.hdf5`` sits beside the data file:
 ``davis/left/pose`` ``(N, 4, 4)`` camera-to-world with ``pose_ts``, and depth maps
 ``depth_image_raw`` (on the raw sensor grid, preferred: events are raw too) or
-``depth_image_rect``, each with ``_ts``. MVSEC ships its calibration as separate YAML files,
-so ``camera`` is None here.
+``depth_image_rect``, each with ``_ts``. IMU: ``davis/left/imu`` ``(N, 6)`` rows ``[ax ay az gx gy
+gz]`` (m/s^2, rad/s: the ROS ``sensor_msgs/Imu`` order) with ``davis/left/imu_ts`` (seconds, the
+events' clock). MVSEC ships its calibration (camera and camera-IMU) as separate YAML files, so
+``camera`` is None here and the IMU calibration is identity and 0 unless given.
+
 """
 
 from __future__ import annotations
@@ -15,11 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .h5_events import h5_guard, is_h5_with, open_h5, read_h5, require
+from ..imu import ImuSamples
+from .h5_events import is_h5_with, open_h5, read_h5, require
 from .recording import GroundTruth, IndexedRecording
 from ..poses import tum_rows
 
 EVENTS = "davis/left/events"
+IMU = "davis/left/imu"
 SENSOR = (346, 260)
 
 
@@ -28,11 +33,12 @@ class MvsecRecording(IndexedRecording):
 
     format = "mvsec"
     suffixes = ("_data.hdf5",)
+    _imu: ImuSamples | None = None
 
     def __init__(self, path: str | Path):
         super().__init__(path)
         self._file = open_h5(self.path)
-        with h5_guard(self):
+        try:
             require(self._file, self.path, EVENTS)
             self._ev = self._file[EVENTS]
             if self._ev.ndim != 2 or self._ev.shape[1] != 4:
@@ -42,6 +48,9 @@ class MvsecRecording(IndexedRecording):
             if gt_path.is_file():
                 self._gt_file = open_h5(gt_path)
                 self.groundtruth = read_h5(gt_path, "/davis/left", lambda: self._groundtruth(gt_path))
+        except BaseException:
+            self.close()
+            raise
 
     @classmethod
     def sniff(cls, path: Path) -> bool:
@@ -79,6 +88,18 @@ class MvsecRecording(IndexedRecording):
                     gt_path, f"/davis/left/{n}[{i}]", lambda: d[i].astype(np.float32))
                 break
         return gt
+
+    def imu_raw(self) -> ImuSamples | None:
+        f = self._file
+        if self._imu is None and IMU in f:
+            require(f, self.path, IMU + "_ts")
+            rows, ts = read_h5(self.path, f"/{IMU}", lambda: (f[IMU][()], f[IMU + "_ts"][()]))
+            if rows.ndim != 2 or rows.shape[1] != 6:
+                raise InputError(self.path, f"shape {rows.shape}, expected (N, 6) rows ax ay az gx gy gz", f"/{IMU}")
+            t = ts * 1e6
+            self._imu = ImuSamples.checked(np.rint(t) if np.isfinite(t).all() else t, rows[:, :3], rows[:, 3:],
+                                           str(self.path), place=lambda i: f"/{IMU} row {i}")
+        return self._imu
 
     def close(self) -> None:
         for f in (getattr(self, "_file", None), getattr(self, "_gt_file", None)):

@@ -1,8 +1,9 @@
 """Camera vendor containers decoded by faery: AEDAT4 (iniVation), DAT (Prophesee), ``.es``.
 
 faery (Rust, numpy-only, LGPL) streams each file packet by packet as structured arrays
-``t (u64 us), x, y, on``. AEDAT4 uses the first event stream of the container; ``.es`` files
-start at t0 = 0. Prophesee ``.raw`` (EVT2/EVT3) has its own decoder in ``prophesee.py``.
+``t (u64 us), x, y, on``. AEDAT4 uses the first event stream of the container (its IMU stream
+is decoded by :mod:`.aedat4`); ``.es`` files start at t0 = 0. Prophesee ``.raw`` (EVT2/EVT3)
+has its own decoder in ``prophesee.py``.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import InputError, first_line
+from ..imu import ImuSamples
+from .aedat4 import read_imu
 from .recording import StreamedRecording, require_nonempty_file
 
 MAGIC = {"aedat": b"#!AER-DAT4.0\r\n", "es": b"Event Stream"}
@@ -39,9 +42,7 @@ class FaeryRecording(StreamedRecording):
             self._size = tuple(int(v) for v in self._decoder.dimensions())
         except InputError:
             raise
-        except BaseException as exc:  # faery raises plain Exception / RuntimeError, or panics
-            if not _decoder_failure(exc):
-                raise
+        except Exception as exc:  # faery raises plain Exception / RuntimeError
             raise InputError(self.path, f"cannot decode as {self.format} ({first_line(exc)})") from None
 
     @property
@@ -52,16 +53,23 @@ class FaeryRecording(StreamedRecording):
         try:
             for packet in self._decoder:
                 yield packet["x"], packet["y"], packet["t"].astype(np.int64), packet["on"]
-        except BaseException as exc:
-            if not _decoder_failure(exc):
-                raise
+        except Exception as exc:
             raise InputError(self.path, f"cannot decode as {self.format} ({first_line(exc)})") from None
 
 
 class Aedat4Recording(FaeryRecording):
+    """AEDAT4: events through faery, the IMU stream (when the file has one) by :mod:`.aedat4`."""
+
     format = "aedat4"
     file_type = "aedat"
     suffixes = (".aedat4", ".aedat")
+    _imu: ImuSamples | None = None
+
+    def imu_raw(self) -> ImuSamples | None:
+        if self._imu is None:
+            self._imu = read_imu(self.path)
+        return self._imu
+
 
     @classmethod
     def sniff(cls, path: Path) -> bool:
@@ -92,12 +100,6 @@ class DatRecording(FaeryRecording):
         with open(path, "rb") as fh:
             head = fh.read(512)
         return head.startswith(b"% ") and b"Data file containing" in head
-
-
-def _decoder_failure(exc: BaseException) -> bool:
-    """An error of faery on a damaged file: an Exception, or the PanicException (a BaseException)
-    pyo3 raises when faery's Rust code panics (seen on fuzzed AEDAT4: a slice out of range)."""
-    return isinstance(exc, Exception) or type(exc).__name__ == "PanicException"
 
 
 def _starts_with(path: Path, magic: bytes) -> bool:

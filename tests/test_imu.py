@@ -186,3 +186,14 @@ def test_simulated_file_carries_imu_and_the_same_events(tmp_path):
         assert len(imu) == 101 and imu.t[0] == 0 and imu.t[-1] == 100_000
         assert a.groundtruth.imu_bias.shape == (101, 6) and "imu_bias" in a.groundtruth.kinds
         assert a.imu_calibration.is_default and b.imu() is None
+
+
+def test_validation_set_rewrites_files_without_imu(tmp_path):
+    from event3r_stream.commands.simulate import _has_imu
+
+    events, cam = random_events(100), Camera(np.array([[50.0, 0, 32], [0, 50, 24], [0, 0, 1]]), 64, 48)
+    old = write_project_h5(tmp_path / "old.h5", events, cam)
+    new = write_project_h5(tmp_path / "new.h5", events, cam, imu=ImuSamples.checked(*_rest(), source="a"))
+    (tmp_path / "broken.h5").write_bytes(b"not hdf5")
+    assert _has_imu(new) and not _has_imu(old) and not _has_imu(tmp_path / "broken.h5")
+    assert not _has_imu(tmp_path / "missing.h5")

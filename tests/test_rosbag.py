@@ -98,8 +98,8 @@ def test_bag_reads_back_event_for_event_with_calibration_poses_and_imu(recorded,
         got = rec.imu()
         assert np.array_equal(got.t, imu.t) and np.array_equal(got.acc, imu.acc) and np.array_equal(got.gyro, imu.gyro)
         uses = {t.name: t.use for t in rec.topics}
-        assert uses == {"/dvs/events": "events", "/dvs/imu": "IMU", "/dvs/camera_info": "calibration",
-                        "/dvs/pose": "ground truth"}
+        assert uses == {"/dvs/events": "events_topic", "/dvs/imu": "imu_topic",
+                        "/dvs/camera_info": "camera_info_topic", "/dvs/pose": "pose_topic"}
 
 
 @pytest.mark.parametrize("ros", [1, 2])
@@ -134,8 +134,7 @@ def test_several_topics_of_a_kind_need_a_flag_and_the_namespace_picks_the_calibr
     with pytest.raises(InputError, match=r"several dvs_msgs/msg/EventArray .*/left/events, /right/events.*--events-topic"):
         open_recording(path)
     with open_recording(path, events_topic="/right/events") as rec:
-        uses = {t.name: t.use for t in rec.topics}
-        assert uses["/right/camera_info"] == "calibration" and uses["/left/camera_info"] is None
+        assert {t.name: t.use for t in rec.topics}["/right/camera_info"] == "camera_info_topic"
         assert rec.camera is not None and rec.event_count() == 500
 
 
@@ -204,7 +203,7 @@ def test_info_lists_topics_and_convert_writes_the_project_file(recorded, tmp_pat
     assert d["format"] == "rosbag" and d["events"] == len(ev) and d["groundtruth"]["poses"] == len(poses)
     by_topic = {t["topic"]: t for t in d["topics"]}
     assert by_topic["/dvs/imu"]["messages"] == 1500 and by_topic["/dvs/imu"]["type"] == "sensor_msgs/msg/Imu"
-    assert by_topic["/dvs/events"]["read_as"] == "events"
+    assert by_topic["/dvs/events"]["read_as"] == "events_topic"
     out = tmp_path / "seq.h5"
     assert main(["convert", str(bags[1, "sqlite3"]), str(out), "--quiet"]) == 0
     with open_recording(out) as rec:

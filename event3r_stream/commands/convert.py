@@ -12,9 +12,10 @@ from ..camera import Camera
 from ..io import Recording, open_recording
 from ..io.project_h5 import ProjectH5Writer
 from ..io.recording import IndexedRecording
+from ..io.imu_options import add_imu_arguments, apply_imu_options
 from ..io.rosbag import add_topic_arguments, topic_options
 
-HELP = "convert a recording to the project HDF5 format (streaming, atomic, with ground truth)"
+HELP = "convert a recording to the project HDF5 format (streaming, atomic, with ground truth and IMU)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -26,6 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compression", choices=("gzip", "lzf"), help="compress the event datasets")
     p.add_argument("--quiet", action="store_true", help="no progress bar (it shows only on a terminal anyway)")
     add_topic_arguments(p)
+    add_imu_arguments(p)
 
 
 def convert(rec: Recording, output: str | Path, chunk: int = 1 << 20, compression: str | None = None,
@@ -48,12 +50,16 @@ def convert(rec: Recording, output: str | Path, chunk: int = 1 << 20, compressio
         if "depth" in gt.kinds:
             for i, t_s in enumerate(gt.depth_t):  # type: ignore[arg-type]
                 writer.add_depth(float(t_s), gt.load_depth(i))  # type: ignore[misc]
+        imu = rec.imu()
+        if imu is not None:  # stored with the sensor's stamps beside the offset that maps them
+            bias = gt.imu_bias if gt.imu_bias is not None and len(gt.imu_bias) == len(imu) else None
+            writer.set_imu(imu.shifted(-rec.imu_calibration.time_offset_us), rec.imu_calibration, bias)
     return Path(output)
 
 
 def run(args: argparse.Namespace) -> int:
     with open_recording(args.input, args.format, sort=args.sort, **topic_options(args)) as rec:
-        out = convert(rec, args.output, args.chunk, args.compression, progress=not args.quiet)
+        out = convert(apply_imu_options(rec, args), args.output, args.chunk, args.compression, progress=not args.quiet)
         if rec.camera is None:
             print(f"note: {args.input} carries no calibration; wrote a 60-degree pinhole placeholder "
                   "(marked calibration/@guessed)", file=sys.stderr)

@@ -10,9 +10,10 @@ from typing import Any
 from tqdm import tqdm
 
 from ..io import Recording, open_recording
+from ..io.imu_options import add_imu_arguments, apply_imu_options
 from ..io.rosbag import RosbagRecording, add_topic_arguments, topic_options
 
-HELP = "print a recording's sensor size, duration, event count, event rate, time range and ground truth"
+HELP = "print a recording's sensor size, duration, event count, event rate, time range, ground truth and IMU"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,6 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true",
                    help="trust the file's index instead of reading (and so checking) every event")
     add_topic_arguments(p)
+    add_imu_arguments(p)
 
 
 def scan(rec: Recording, progress: bool = False) -> tuple[int, int | None, int | None]:
@@ -62,10 +64,36 @@ def describe(rec: Recording, full: bool = True, progress: bool = False) -> dict[
         "poses": 0 if gt.poses is None else len(gt.poses),
         "depth": 0 if "depth" not in gt.kinds else len(gt.depth_t),  # type: ignore[arg-type]
     }
+    out["imu"] = describe_imu(rec)
     if isinstance(rec, RosbagRecording):
         out["topics"] = [{"topic": t.name, "type": t.msgtype, "messages": t.count, "read_as": t.use}
                          for t in rec.topics]
     return out
+
+
+def describe_imu(rec: Recording) -> dict[str, Any] | None:
+    """IMU samples (count, rate, span in the events' time base) and calibration; None without IMU."""
+    imu = rec.imu()
+    if imu is None:
+        return None
+    cal = rec.imu_calibration
+    out: dict[str, Any] = {"samples": len(imu), "rate_hz": imu.rate_hz, "span_s": imu.span_us * 1e-6,
+                           "time_offset_us": cal.time_offset_us, "T_cam_imu": cal.T_cam_imu.tolist(),
+                           "calibration_default": cal.is_default}
+    if len(imu):
+        out.update(t_first_us=int(imu.t[0]), t_last_us=int(imu.t[-1]))
+    return out
+
+
+def _imu_line(imu: dict[str, Any] | None) -> str:
+    if imu is None:
+        return "imu:          none"
+    if not imu["samples"]:
+        return "imu:          0 samples"
+    cal = "identity, offset 0 (default)" if imu["calibration_default"] else \
+        f"T_cam_imu from the file or flags, offset {imu['time_offset_us']} us"
+    return (f"imu:          {imu['samples']:,} samples, {imu['rate_hz']:.1f} Hz, {imu['span_s']:.6f} s "
+            f"({imu['t_first_us'] * 1e-6:.6f} .. {imu['t_last_us'] * 1e-6:.6f} s); calibration: {cal}")
 
 
 def format_text(d: dict[str, Any]) -> str:
@@ -85,6 +113,7 @@ def format_text(d: dict[str, Any]) -> str:
     gt = d["groundtruth"]
     kinds = [f"{gt['poses']} poses"] * bool(gt["poses"]) + [f"{gt['depth']} depth maps"] * bool(gt["depth"])
     lines.append(f"ground truth: {', '.join(kinds) if kinds else 'none'}")
+    lines.append(_imu_line(d["imu"]))
     if "topics" in d:
         lines.append("topics:")
         lines += [f"  {t['topic']}  {t['type']}  {t['messages']} messages  "
@@ -94,6 +123,6 @@ def format_text(d: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     with open_recording(args.file, args.format, sort=args.sort, **topic_options(args)) as rec:
-        d = describe(rec, full=not args.quick, progress=True)
+        d = describe(apply_imu_options(rec, args), full=not args.quick, progress=True)
     print(json.dumps(d) if args.json else format_text(d))
     return 0

@@ -80,8 +80,9 @@ def _validation_set(args: argparse.Namespace) -> int:
 
     out = args.validation_set
     out.mkdir(parents=True, exist_ok=True)
-    todo = [s for s in VALIDATION if not (out / f"{s.name}.h5").exists()]
-    print(f"{len(VALIDATION) - len(todo)} of {len(VALIDATION)} validation sequences already in {out}")
+    todo = [s for s in VALIDATION if not _has_imu(out / f"{s.name}.h5")]
+    print(f"{len(VALIDATION) - len(todo)} of {len(VALIDATION)} validation sequences already in {out} "
+          "(files without IMU are written again)")
     jobs = [(s, out / f"{s.name}.h5", args.device, args.compile) for s in todo]
     if args.jobs <= 1 or len(jobs) <= 1:
         for job in jobs:
@@ -93,6 +94,17 @@ def _validation_set(args: argparse.Namespace) -> int:
             for line in pool.map(_one, jobs):
                 print(line)
     return 0
+
+
+def _has_imu(path: Path) -> bool:
+    """True for a readable project file that has an ``imu`` group (files from before IMU have none)."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            return "imu" in f
+    except (OSError, ValueError):
+        return False
 
 
 def _one(job) -> str:
