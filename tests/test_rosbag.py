@@ -98,8 +98,8 @@ def test_bag_reads_back_event_for_event_with_calibration_poses_and_imu(recorded,
         got = rec.imu()
         assert np.array_equal(got.t, imu.t) and np.array_equal(got.acc, imu.acc) and np.array_equal(got.gyro, imu.gyro)
         uses = {t.name: t.use for t in rec.topics}
-        assert uses == {"/dvs/events": "events_topic", "/dvs/imu": "imu_topic",
-                        "/dvs/camera_info": "camera_info_topic", "/dvs/pose": "pose_topic"}
+        assert uses == {"/dvs/events": "events", "/dvs/imu": "IMU", "/dvs/camera_info": "calibration",
+                        "/dvs/pose": "ground truth"}
 
 
 @pytest.mark.parametrize("ros", [1, 2])
@@ -134,7 +134,8 @@ def test_several_topics_of_a_kind_need_a_flag_and_the_namespace_picks_the_calibr
     with pytest.raises(InputError, match=r"several dvs_msgs/msg/EventArray .*/left/events, /right/events.*--events-topic"):
         open_recording(path)
     with open_recording(path, events_topic="/right/events") as rec:
-        assert {t.name: t.use for t in rec.topics}["/right/camera_info"] == "camera_info_topic"
+        uses = {t.name: t.use for t in rec.topics}
+        assert uses["/right/camera_info"] == "calibration" and uses["/left/camera_info"] is None
         assert rec.camera is not None and rec.event_count() == 500
 
 
@@ -203,7 +204,7 @@ def test_info_lists_topics_and_convert_writes_the_project_file(recorded, tmp_pat
     assert d["format"] == "rosbag" and d["events"] == len(ev) and d["groundtruth"]["poses"] == len(poses)
     by_topic = {t["topic"]: t for t in d["topics"]}
     assert by_topic["/dvs/imu"]["messages"] == 1500 and by_topic["/dvs/imu"]["type"] == "sensor_msgs/msg/Imu"
-    assert by_topic["/dvs/events"]["read_as"] == "events_topic"
+    assert by_topic["/dvs/events"]["read_as"] == "events"
     out = tmp_path / "seq.h5"
     assert main(["convert", str(bags[1, "sqlite3"]), str(out), "--quiet"]) == 0
     with open_recording(out) as rec:
@@ -243,3 +244,15 @@ def test_run_and_eval_on_the_bag_match_the_hdf5(simulated, tmp_path, capsys):
     assert ates[1]["matched"] == ates[0]["matched"]
     for key in ("ate_rmse", "scale", "rpe_trans_rmse", "rpe_rot_deg_rmse"):
         assert ates[1][key] == pytest.approx(ates[0][key], rel=0.02), key
+
+
+def test_events_are_decoded_in_bounded_blocks(recorded, monkeypatch):
+    """Memory stays bounded: blocks hold at most BLOCK_EVENTS plus one message, whatever the bag's size."""
+    import event3r_stream.io.rosbag as rosbag
+
+    ev, _, _, bags = recorded
+    monkeypatch.setattr(rosbag, "BLOCK_EVENTS", 1_000)
+    per_message = 7_000 * len(ev) // 1_500_000 * 2  # 7 ms arrays of a uniform stream, with margin
+    with open_recording(bags[2, "mcap"]) as rec:
+        sizes = [len(cols[0]) for cols in rec._blocks()]
+    assert sum(sizes) == len(ev) and len(sizes) > 10 and max(sizes) <= 1_000 + per_message
