@@ -1,6 +1,6 @@
 """Read throughput per format: files of the real layouts built in a temp folder, read in chunks.
 
-Floors (issue 2): ECD text >= 10 M events/s, project HDF5 >= 50 M events/s. Prints wall-clock and
+Floors (issues 2, 15): ECD text and ROS bags >= 10 M events/s, project HDF5 >= 50 M events/s. Prints wall-clock and
 process-CPU rates (the machine is shared: CPU time is the one-core figure), median of repeats.
 Each read is the full path users get: ``open_recording(...).chunks()`` with validation.
 
@@ -24,6 +24,7 @@ from event3r_stream.camera import Camera
 from event3r_stream.events import Events
 from event3r_stream.io import open_recording
 from event3r_stream.io.project_h5 import write_project_h5
+from event3r_stream.io.rosbag import write_bag
 
 
 def make_events(n: int, w: int, h: int) -> Events:
@@ -89,12 +90,17 @@ def main() -> None:
             "Prophesee EVT2 raw": write_faery(d / "b.raw", ev, "evt2"),
             "AEDAT4 (faery, lz4)": write_faery(d / "c.aedat4", ev, None),
             "npy (memory map)": d / "e.npy",
+            # dvs_msgs/EventArray of 10 ms (about 20k events, the rate of a busy DAVIS)
+            "ROS 1 bag": write_bag(d / "r.bag", [ev], 1, message_us=10_000),
+            "ROS 2 bag (sqlite3)": write_bag(d / "r2", [ev], 2, message_us=10_000),
+            "ROS 2 bag (mcap)": write_bag(d / "r3", [ev], 2, message_us=10_000, storage="mcap"),
+            "ROS 1 bag, 1 ms arrays": write_bag(d / "s.bag", [ev], 1, message_us=1_000),
         }
         arr = np.zeros(n, dtype=[("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "i1")])
         for f in "txyp":
             arr[f] = getattr(ev, f)
         np.save(files["npy (memory map)"], arr)
-        floors = {"project HDF5": 50, "ECD text": 10}
+        floors = {"project HDF5": 50, "ECD text": 10, "ROS 1 bag": 10, "ROS 2 bag (sqlite3)": 10, "ROS 2 bag (mcap)": 10}
         open_recording(files["ECD text"]).event_count()  # compile (or load) the text parser first
         print(f"read {n / 1e6:.1f} M events per format, chunks of 1 M, median of {args.repeats}")
         print(f"{'format':24s} {'wall M ev/s':>12s} {'cpu M ev/s':>12s}  floor")

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera
-from ..errors import InputError
-from .h5_events import H5ColumnsRecording, is_h5_with, open_h5, read_h5
+from ..errors import InputError, first_line
+from .h5_events import H5ColumnsRecording, h5_guard, is_h5_with, open_h5, read_h5
 
 SENSOR = (640, 480)
 
@@ -31,15 +31,12 @@ class DsecRecording(H5ColumnsRecording):
     def __init__(self, path: str | Path):
         super().__init__(path)
         self._file = open_h5(self.path)
-        try:
+        with h5_guard(self):
             f = self._file
             t_offset = int(read_h5(self.path, "/t_offset", lambda: f["t_offset"][()])) if "t_offset" in f else 0
             self._open_columns("events", "ms_to_idx", t_add=t_offset)
             self.rectify_map = load_rectify_map(self.path.with_name("rectify_map.h5"))
             self.camera = load_calibration(self.path, rectified=self.rectify_map is not None)
-        except BaseException:
-            self.close()
-            raise
 
     @classmethod
     def sniff(cls, path: Path) -> bool:
@@ -85,5 +82,5 @@ def load_calibration(events_path: Path, rectified: bool) -> Camera | None:
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
         model = "equidistant" if cam.get("distortion_model") == "equidistant" else "radtan"
         return Camera(K, w, h, np.array(dist + [0.0] * (5 - len(dist))), model)
-    except (KeyError, TypeError, ValueError, yaml.YAMLError) as exc:
-        raise InputError(found, f"not a DSEC camera calibration ({exc})") from None
+    except (KeyError, TypeError, ValueError, AttributeError, yaml.YAMLError) as exc:
+        raise InputError(found, f"not a DSEC camera calibration ({first_line(exc)})") from None

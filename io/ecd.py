@@ -18,10 +18,11 @@ from typing import Iterator
 import numpy as np
 
 from ..camera import Camera
-from ..errors import InputError
+from ..errors import InputError, first_line
 from ..imu import ImuSamples
 from .imu_text import read_imu_text
 from .recording import GroundTruth, StreamedRecording, require_nonempty_file
+from .files import ZIP_ERRORS
 from .text_events import iter_text_blocks, looks_like_event_text
 from .tum import read_tum
 
@@ -55,7 +56,6 @@ class EcdRecording(StreamedRecording):
             self._imu = read_imu_text(self._imu_file, t_scale_us=1e6, gyro_first=False)
         return self._imu
 
-
     @classmethod
     def sniff(cls, path: Path) -> bool:
         try:
@@ -81,8 +81,8 @@ class EcdRecording(StreamedRecording):
                     member = next((n for n in names if Path(n).name == "events.txt"), names[0])
                     with zf.open(member) as fh:
                         yield from iter_text_blocks(fh, f"{self.events_file}:{member}")
-            except (zipfile.BadZipFile, EOFError, OSError) as exc:
-                raise InputError(self.events_file, f"damaged zip archive ({exc})") from None
+            except ZIP_ERRORS as exc:
+                raise InputError(self.events_file, f"damaged zip archive ({first_line(exc)})") from None
         else:
             with open(self.events_file, "rb") as fh:
                 yield from iter_text_blocks(fh, str(self.events_file))

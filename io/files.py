@@ -1,11 +1,20 @@
-"""Atomic file output: write to a temporary sibling, then rename over the target."""
+"""Atomic file output (write to a temporary sibling, then rename over the target), and what
+reading a damaged zip archive raises."""
 
 from __future__ import annotations
 
 import os
+import struct
+import zipfile
+import zlib
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
+
+ZIP_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, struct.error, NotImplementedError,
+              RuntimeError)
+"""zipfile on a damaged archive: bad headers, corrupt deflate data (zlib.error), an unknown
+compression method (NotImplementedError), an encryption flag (RuntimeError), bad names (ValueError)."""
 
 
 def temp_sibling(path: Path) -> Path:

@@ -4,11 +4,22 @@ Opening turns every HDF5 failure (not HDF5, truncated, missing dataset, unreadab
 an :class:`~event3r_stream.errors.InputError` naming the file and the dataset. Columnar files
 (``events/{x,y,t,p}``) seek through a millisecond index when they have one (``ms_to_idx``) and
 by bisection of ``t`` otherwise.
+
+libhdf5 can loop forever on some damaged files (reading an attribute: HDFGroup/hdf5#1707,
+h5py#2088), inside native code that no signal interrupts. So before the first open of a file
+(content sniffing included) a forked child reads its whole structure, every group, dataset
+header and attribute, under a time limit (:func:`probe`); a file it cannot finish is an
+InputError, never a hang of the command.
 """
 
 from __future__ import annotations
 
+import os
+import signal
+import time
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import h5py
 import numpy as np
@@ -24,13 +35,61 @@ except ImportError:  # pragma: no cover - depends on the environment
     HAVE_HDF5PLUGIN = False
 
 
+H5_ERRORS = (OSError, KeyError, RuntimeError, ValueError, TypeError)
+"""What h5py raises on a damaged file (it maps libhdf5's error classes onto these)."""
+PROBE_SECONDS = 10.0
+_probed: dict[tuple[str, int, int], bool] = {}
+
+
+def probe(path: Path, limit_s: float = PROBE_SECONDS) -> None:
+    """Walk the file's structure in a forked child; InputError if libhdf5 does not finish in
+    ``limit_s`` (a damaged file). Other failures are left to the reader, which reports them.
+    Done once per file version (path, size, modification time); skipped where fork is missing."""
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key in _probed or not hasattr(os, "fork"):
+        return
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child; coverage does not follow it
+        try:
+            with h5py.File(path, "r") as f:
+                _walk(f)
+        finally:
+            os._exit(0)
+    deadline = time.monotonic() + limit_s
+    while os.waitpid(pid, os.WNOHANG) == (0, 0):
+        if time.monotonic() > deadline:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            raise InputError(path, f"libhdf5 did not finish reading the file's structure in {limit_s:g} s: "
+                             "the file is damaged (libhdf5 loops forever on some, HDFGroup/hdf5#1707)")
+        time.sleep(0.002)
+    _probed[key] = True
+
+
+def _walk(group: h5py.Group) -> None:
+    """Every object header and attribute under ``group`` (what libhdf5 parses on first use)."""
+    for value in group.attrs.values():
+        del value
+    for name in group:
+        obj = group.get(name)
+        if isinstance(obj, h5py.Group):
+            _walk(obj)
+        elif isinstance(obj, h5py.Dataset):
+            _ = obj.shape, obj.dtype, obj.chunks, obj.compression
+            for value in obj.attrs.values():
+                del value
+
+
 def open_h5(path: Path) -> h5py.File:
     """Open ``path`` read-only; a file that is not (or no longer) valid HDF5 is an InputError."""
     if path.is_file() and path.stat().st_size == 0:
         raise InputError(path, "the file is empty")
     try:
+        if h5py.is_hdf5(path):
+            probe(path)
         return h5py.File(path, "r")
-    except OSError as exc:
+    except H5_ERRORS as exc:
         raise InputError(path, f"cannot open as HDF5 ({first_line(exc)}); truncated or not an HDF5 file") from None
 
 
@@ -41,10 +100,24 @@ def is_h5_with(path: Path, *datasets: str) -> bool:
     try:
         if not h5py.is_hdf5(path):
             return False
+        probe(path)
         with h5py.File(path, "r") as f:
             return all(d in f for d in datasets)
-    except OSError:
+    except H5_ERRORS:
         return False
+
+
+@contextmanager
+def h5_guard(recording: IndexedRecording) -> Iterator[None]:
+    """Around a reader's opening: any failure closes its files; h5py's errors become an InputError."""
+    try:
+        yield
+    except H5_ERRORS as exc:
+        recording.close()
+        raise InputError(recording.path, f"cannot read ({first_line(exc)}); a damaged HDF5 file") from None
+    except BaseException:
+        recording.close()
+        raise
 
 
 def require(f: h5py.File, path: Path, *datasets: str) -> None:
@@ -58,7 +131,7 @@ def read_h5(path: Path, what: str, read):  # type: ignore[no-untyped-def]
     """Run ``read()`` and turn a damaged-file error into an InputError naming ``what``."""
     try:
         return read()
-    except (OSError, ValueError, KeyError) as exc:
+    except H5_ERRORS as exc:
         hint = "" if HAVE_HDF5PLUGIN or "filter" not in first_line(exc) else "; install hdf5plugin"
         raise InputError(path, f"cannot read ({first_line(exc)}){hint}", what) from None
 

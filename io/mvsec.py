@@ -8,7 +8,6 @@ DAVIS346 (346x260). Ground truth, when ``*_gt.hdf5`` sits beside the data file:
 gz]`` (m/s^2, rad/s: the ROS ``sensor_msgs/Imu`` order) with ``davis/left/imu_ts`` (seconds, the
 events' clock). MVSEC ships its calibration (camera and camera-IMU) as separate YAML files, so
 ``camera`` is None here and the IMU calibration is identity and 0 unless given.
-
 """
 
 from __future__ import annotations
@@ -19,7 +18,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..imu import ImuSamples
-from .h5_events import is_h5_with, open_h5, read_h5, require
+from .h5_events import h5_guard, is_h5_with, open_h5, read_h5, require
 from .recording import GroundTruth, IndexedRecording
 from ..poses import tum_rows
 
@@ -38,7 +37,7 @@ class MvsecRecording(IndexedRecording):
     def __init__(self, path: str | Path):
         super().__init__(path)
         self._file = open_h5(self.path)
-        try:
+        with h5_guard(self):
             require(self._file, self.path, EVENTS)
             self._ev = self._file[EVENTS]
             if self._ev.ndim != 2 or self._ev.shape[1] != 4:
@@ -48,9 +47,6 @@ class MvsecRecording(IndexedRecording):
             if gt_path.is_file():
                 self._gt_file = open_h5(gt_path)
                 self.groundtruth = read_h5(gt_path, "/davis/left", lambda: self._groundtruth(gt_path))
-        except BaseException:
-            self.close()
-            raise
 
     @classmethod
     def sniff(cls, path: Path) -> bool:

@@ -9,16 +9,22 @@ members are loaded whole. The sensor size is read from ``width``/``height`` (or
 
 from __future__ import annotations
 
+import math
 import struct
+import tokenize
 import zipfile
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
 from ..errors import InputError, first_line
+from .files import ZIP_ERRORS
 from .recording import IndexedRecording, require_nonempty_file
 
 _SCAN = 1 << 22
+NUMPY_ERRORS = ZIP_ERRORS + (SyntaxError, tokenize.TokenError, TypeError, OverflowError)
+"""numpy's header parser on a damaged file raises these besides ValueError (it tokenizes the header)."""
 
 
 class NumpyRecording(IndexedRecording):
@@ -34,7 +40,7 @@ class NumpyRecording(IndexedRecording):
             cols, size = _open_npz(self.path) if zipfile.is_zipfile(self.path) else _open_npy(self.path)
         except InputError:
             raise
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        except NUMPY_ERRORS as exc:
             raise InputError(self.path, f"cannot read as numpy ({first_line(exc)})") from None
         self._cols = cols
         lengths = {len(c) for c in cols.values()}
@@ -82,6 +88,9 @@ class NumpyRecording(IndexedRecording):
                     raise InputError(self.path, f"{name} is not finite (NaN or inf)",
                                      f"event {a + int(np.argmax(~np.isfinite(col)))}")
             w, h = max(w, int(x.max()) + 1), max(h, int(y.max()) + 1)
+        if not (0 < w <= 65536 and 0 < h <= 65536) or max(w, h) == 65536:
+            raise InputError(self.path, f"coordinates up to x={w - 1}, y={h - 1} imply no valid sensor size "
+                             "(at most 65535x65535); give width and height in an .npz")
         return w, h
 
 
@@ -91,6 +100,9 @@ def _fields(found: dict[str, np.ndarray], path: Path) -> dict[str, np.ndarray]:
     missing = [k for k in "txyp" if k not in found]
     if missing:
         raise InputError(path, f"missing field(s) {', '.join(missing)} (expected t, x, y, p)")
+    for k in "txyp":
+        if found[k].dtype.kind not in "biuf":
+            raise InputError(path, f"field {k} has type {found[k].dtype}, expected numbers")
     return {k: found[k] for k in "txyp"}
 
 
@@ -119,16 +131,26 @@ def _member(path: Path, zf: zipfile.ZipFile, name: str) -> np.ndarray:
     info = zf.getinfo(name)
     if info.compress_type != zipfile.ZIP_STORED or info.file_size < 4096:
         with zf.open(name) as fh:
+            shape, _, dtype = _array_header(fh)
+            claimed = math.prod(shape) * dtype.itemsize
+            if claimed > info.file_size:  # read_array would allocate the claim before reading
+                raise InputError(path, f"member {name} claims {claimed} bytes of data, it holds {info.file_size}")
+        with zf.open(name) as fh:
             return np.lib.format.read_array(fh, allow_pickle=False)
     with open(path, "rb") as fh:
         fh.seek(info.header_offset)
         local = fh.read(30)
         name_len, extra_len = struct.unpack("<HH", local[26:30])
         fh.seek(info.header_offset + 30 + name_len + extra_len)
-        version = np.lib.format.read_magic(fh)
-        reader = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        shape, fortran, dtype = reader(fh)
+        shape, fortran, dtype = _array_header(fh)
         offset = fh.tell()
     if dtype.hasobject:
         raise InputError(path, f"member {name} holds Python objects", name)
     return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape, order="F" if fortran else "C")
+
+
+def _array_header(fh: BinaryIO) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """Shape, Fortran order and dtype from an ``.npy`` header at the stream's position."""
+    version = np.lib.format.read_magic(fh)
+    reader = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    return reader(fh)

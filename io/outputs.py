@@ -14,10 +14,11 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, first_line
 from ..ply import decode_ply, encode_ply
 from ..poses import format_tum
 from .files import atomic_path, write_bytes_atomic
+from .h5_events import H5_ERRORS, open_h5
 from .tum import read_tum
 
 TRAJECTORY = "trajectory.tum"
@@ -66,12 +67,12 @@ def write_keyframes(path: str | Path, kf: KeyframeArrays) -> None:
 def read_keyframes(path: str | Path) -> KeyframeArrays:
     """Read back a keyframes.h5."""
     try:
-        with h5py.File(path, "r") as f:
+        with open_h5(Path(path)) as f:
             return KeyframeArrays(*(f[k][()] for k in ("t", "T_wc", "K", "depth", "conf")))
     except KeyError as exc:
         raise InputError(path, f"missing dataset {exc}") from None
-    except OSError as exc:
-        raise InputError(path, f"cannot read HDF5 ({exc})") from None
+    except H5_ERRORS as exc:
+        raise InputError(path, f"cannot read HDF5 ({first_line(exc)})") from None
 
 
 def write_map(path: str | Path, points: np.ndarray, confidence: np.ndarray) -> None:

@@ -19,7 +19,7 @@ from ..errors import InputError
 from ..events import P_DTYPE, T_DTYPE, X_DTYPE, Events
 from ..imu import ImuCalibration, ImuSamples
 from .files import commit, temp_sibling
-from .h5_events import H5ColumnsRecording, is_h5_with, open_h5, read_h5, require
+from .h5_events import H5_ERRORS, H5ColumnsRecording, h5_guard, is_h5_with, open_h5, read_h5, require
 from .recording import GroundTruth
 
 FORMAT = "event3r-stream/1"
@@ -36,11 +36,8 @@ class ProjectH5Recording(H5ColumnsRecording):
     def __init__(self, path: str | Path):
         super().__init__(path)
         self._file = open_h5(self.path)
-        try:
+        with h5_guard(self):
             self._open()
-        except BaseException:
-            self.close()
-            raise
 
     def _open(self) -> None:
         f = self._file
@@ -88,7 +85,7 @@ class ProjectH5Recording(H5ColumnsRecording):
         try:
             with h5py.File(path, "r") as f:
                 return f.attrs.get("format") == FORMAT
-        except OSError:
+        except H5_ERRORS:
             return False
 
     @property

@@ -68,10 +68,10 @@ def sensor_size(header: dict[str, str], path: Path) -> tuple[int, int]:
     """The sensor size the header states or implies."""
     geometry = re.match(r"(\d+)\s*x\s*(\d+)", header.get("geometry", ""))
     if geometry:
-        return int(geometry.group(1)), int(geometry.group(2))
+        return _checked_size(geometry.group(1), geometry.group(2), "% geometry", path)
     fields = dict(kv.split("=", 1) for kv in header.get("format", "").split(";")[1:] if "=" in kv)
     if "width" in fields and "height" in fields:
-        return int(fields["width"]), int(fields["height"])
+        return _checked_size(fields["width"], fields["height"], "% format", path)
     names = " ".join(f"{k} {v}" for k, v in header.items()).lower()
     for fragments, size in _GENERATIONS:
         if any(f in names for f in fragments):
@@ -79,6 +79,15 @@ def sensor_size(header: dict[str, str], path: Path) -> tuple[int, int]:
     warnings.warn(f"{path}: header states no sensor size; assuming {FALLBACK_SIZE[0]}x{FALLBACK_SIZE[1]}",
                   stacklevel=3)
     return FALLBACK_SIZE
+
+
+def _checked_size(width: str, height: str, line: str, path: Path) -> tuple[int, int]:
+    """The header's stated size as numbers between 1 and 65535."""
+    w, h = width.strip(), height.strip()
+    if not (w.isdigit() and h.isdigit() and len(w) <= 5 and len(h) <= 5 and 0 < int(w) <= 65535 and 0 < int(h) <= 65535):
+        raise InputError(path, f"header states the sensor size {w[:20]!r} x {h[:20]!r}, expected numbers from 1 "
+                         "to 65535", f"header line {line}")
+    return int(w), int(h)
 
 
 class PropheseeRawRecording(StreamedRecording):

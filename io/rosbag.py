@@ -38,6 +38,7 @@ POSE = "geometry_msgs/msg/PoseStamped"
 KINDS: dict[str, tuple[str, ...]] = {  # option -> the message types it accepts
     "events_topic": EVENT_ARRAYS, "imu_topic": (IMU,), "camera_info_topic": (CAMERA_INFO,), "pose_topic": (POSE,),
 }
+READ_AS = {"events_topic": "events", "imu_topic": "IMU", "camera_info_topic": "calibration", "pose_topic": "ground truth"}
 BLOCK_EVENTS = 1 << 18  # events decoded at once (a few MB of message bytes)
 
 # rpg_dvs_ros dvs_msgs and prophesee_ros_wrapper prophesee_event_msgs (the same layout, comments dropped)
@@ -66,7 +67,7 @@ class Topic:
     name: str
     msgtype: str
     count: int
-    use: str | None = None  # an option name of KINDS, or None (not read)
+    use: str | None = None  # what it is read as (READ_AS), or None (not read)
 
 
 def add_topic_arguments(p: argparse.ArgumentParser) -> None:
@@ -126,7 +127,7 @@ class RosbagRecording(StreamedRecording):
                      "pose_topic": self._choose("pose_topic", pose_topic)}
             self.topics: list[Topic] = [
                 Topic(name, info.msgtype or "?", info.msgcount,
-                      next((o for o, c in found.items() if c is not None and c.topic == name), None))
+                      next((READ_AS[o] for o, c in found.items() if c is not None and c.topic == name), None))
                 for name, info in sorted(self._reader.topics.items())]
             self._imu_conn = found["imu_topic"]
             self._check_event_layout()
@@ -322,7 +323,7 @@ _IMU_DOUBLES = 37  # orientation 4, covariance 9, angular velocity 3, covariance
 
 def _field(msg: Any, name: str) -> Any:
     """A CameraInfo field: lower case in ROS 2 (``k``), upper case in ROS 1 (``K``)."""
-    return getattr(msg, name, None) if hasattr(msg, name) else getattr(msg, name.upper())
+    return getattr(msg, name) if hasattr(msg, name) else getattr(msg, name.upper())
 
 
 def _open_reader(path: Path) -> Any:

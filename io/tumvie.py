@@ -10,7 +10,6 @@ Kannala-Brandt (``kb4``) -> the equidistant model. IMU: ``imu_data.txt`` beside 
 camera time + offset = IMU time, so the IMU's offset is its negative).
 """
 
-
 from __future__ import annotations
 
 import json
@@ -23,7 +22,7 @@ from scipy.spatial.transform import Rotation
 from ..camera import Camera
 from ..errors import InputError
 from ..imu import ImuCalibration, ImuSamples
-from .h5_events import H5ColumnsRecording, is_h5_with, open_h5
+from .h5_events import H5_ERRORS, H5ColumnsRecording, h5_guard, is_h5_with, open_h5
 from .imu_text import read_imu_text
 from .project_h5 import FORMAT as PROJECT_FORMAT
 from .recording import GroundTruth
@@ -41,16 +40,13 @@ class TumVieRecording(H5ColumnsRecording):
     def __init__(self, path: str | Path):
         super().__init__(path)
         self._file = open_h5(self.path)
-        try:
+        with h5_guard(self):
             self._open_columns("events", "ms_to_idx")
             self.camera = load_calibration(self.path)
             mocap = self.path.with_name("mocap_data.txt")
             if mocap.is_file():
                 self.groundtruth = GroundTruth(poses=read_tum(mocap, t_scale=1e-6))
             self.imu_calibration = load_imu_calibration(self.path)
-        except BaseException:
-            self.close()
-            raise
         self._imu: ImuSamples | None = None
 
     def imu_raw(self) -> ImuSamples | None:
@@ -59,13 +55,15 @@ class TumVieRecording(H5ColumnsRecording):
             self._imu = read_imu_text(imu_file, t_scale_us=1.0, gyro_first=True, extra_columns=1)
         return self._imu
 
-
     @classmethod
     def sniff(cls, path: Path) -> bool:
         if not is_h5_with(path, "events/x", "events/y", "events/t", "events/p"):
             return False
-        with h5py.File(path, "r") as f:
-            return "t_offset" not in f and f.attrs.get("format") != PROJECT_FORMAT
+        try:
+            with h5py.File(path, "r") as f:
+                return "t_offset" not in f and f.attrs.get("format") != PROJECT_FORMAT
+        except H5_ERRORS:
+            return False
 
     @property
     def sensor_size(self) -> tuple[int, int]:

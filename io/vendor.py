@@ -42,7 +42,9 @@ class FaeryRecording(StreamedRecording):
             self._size = tuple(int(v) for v in self._decoder.dimensions())
         except InputError:
             raise
-        except Exception as exc:  # faery raises plain Exception / RuntimeError
+        except BaseException as exc:  # faery raises plain Exception / RuntimeError, or panics
+            if not _decoder_failure(exc):
+                raise
             raise InputError(self.path, f"cannot decode as {self.format} ({first_line(exc)})") from None
 
     @property
@@ -53,7 +55,9 @@ class FaeryRecording(StreamedRecording):
         try:
             for packet in self._decoder:
                 yield packet["x"], packet["y"], packet["t"].astype(np.int64), packet["on"]
-        except Exception as exc:
+        except BaseException as exc:
+            if not _decoder_failure(exc):
+                raise
             raise InputError(self.path, f"cannot decode as {self.format} ({first_line(exc)})") from None
 
 
@@ -100,6 +104,12 @@ class DatRecording(FaeryRecording):
         with open(path, "rb") as fh:
             head = fh.read(512)
         return head.startswith(b"% ") and b"Data file containing" in head
+
+
+def _decoder_failure(exc: BaseException) -> bool:
+    """An error of faery on a damaged file: an Exception, or the PanicException (a BaseException)
+    pyo3 raises when faery's Rust code panics (seen on fuzzed AEDAT4: a slice out of range)."""
+    return isinstance(exc, Exception) or type(exc).__name__ == "PanicException"
 
 
 def _starts_with(path: Path, magic: bytes) -> bool:
