@@ -75,7 +75,7 @@ def add_topic_arguments(p: argparse.ArgumentParser) -> None:
     for option, types in KINDS.items():
         flag = "--" + option.replace("_", "-")
         p.add_argument(flag, metavar="TOPIC", dest=option,
-                       help=f"ROS bags: the {'/'.join(t.replace('/msg/', '/') for t in types)} topic "
+                       help=f"ROS bags: the {' or '.join(t.replace('/msg/', '/') for t in types)} topic "
                             "(default: the bag's only one)")
 
 
