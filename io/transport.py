@@ -3,6 +3,7 @@
 Key layout (ARCHITECTURE.md, contract), all payloads in the wire format of :mod:`.wire`::
 
     event3r/<run>/events          input event packets             EventPublisher -> EventSubscriber
+    event3r/<run>/imu             input IMU packets               ImuPublisher -> ImuSubscriber (imu_transport)
     event3r/<run>/pose            one per processed window        RunPublisher.pose
     event3r/<run>/keyframe/<id>   one per keyframe (re-sent)      RunPublisher.keyframe
     event3r/<run>/map/delta       fused-map changes               RunPublisher.map_delta
@@ -76,6 +77,10 @@ class Keys:
     @property
     def events(self) -> str:
         return f"{self.prefix}/events"
+
+    @property
+    def imu(self) -> str:
+        return f"{self.prefix}/imu"
 
     @property
     def pose(self) -> str:

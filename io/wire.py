@@ -24,6 +24,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..events import Events
+from ..imu import ImuSamples
 
 MAGIC = b"E3RW"
 VERSION = 1
@@ -41,6 +42,7 @@ class MessageType(enum.IntEnum):
     MAP = 5
     TRAJECTORY = 6
     STATUS = 7
+    IMU = 8
 
 
 EVENTS_END_OF_STREAM = 1
@@ -54,6 +56,16 @@ class EventPacket:
     seq: int
     events: Events
     end_of_stream: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class ImuPacket:
+    """IMU samples (t in the events' time base: any time offset already applied) with a
+    per-publisher sequence number, and the camera-IMU extrinsic ``T_cam_imu`` they go with."""
+
+    seq: int
+    samples: ImuSamples
+    T_cam_imu: np.ndarray = field(default_factory=lambda: np.eye(4))
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,11 +177,12 @@ class Status:
         return out
 
 
-Message = EventPacket | Pose | Keyframe | MapDelta | MapSnapshot | Trajectory | Status
+Message = EventPacket | ImuPacket | Pose | Keyframe | MapDelta | MapSnapshot | Trajectory | Status
 M = TypeVar("M")
 
 # Fixed parts of each body (after the header).
 _EVENTS = struct.Struct("<QIHHII")  # seq, n, width, height, flags, reserved
+_IMU = struct.Struct("<QII")  # seq, n, reserved  (+ T_cam_imu 16 f64, t n i64, acc 3n f64, gyro 3n f64)
 _POSE = struct.Struct("<Qdqd")  # seq, t_s, keyframe_id, quality  (+ T_wc 16 f64)
 _KEYFRAME = struct.Struct("<QdII")  # id, t_s, height, width  (+ T_wc 16 f64, K 9 f64)
 _MAP_DELTA = struct.Struct("<QQQII")  # epoch, version, base_version, n, n_removed
@@ -209,6 +222,18 @@ def _body_events(m: EventPacket) -> list[bytes]:
         _le(e.x, "u2"),
         _le(e.y, "u2"),
         _le(e.p, "i1"),
+    ]
+
+
+def _body_imu(m: ImuPacket) -> list[bytes]:
+    s = m.samples
+    n = len(s)
+    return [
+        _IMU.pack(m.seq, n, 0),
+        _le(m.T_cam_imu, "f8", (4, 4), "T_cam_imu"),
+        _le(s.t, "i8", (n,), "t"),
+        _le(s.acc, "f8", (n, 3), "acc"),
+        _le(s.gyro, "f8", (n, 3), "gyro"),
     ]
 
 
@@ -270,6 +295,7 @@ def _json_safe(values: dict[str, Any]) -> dict[str, Any]:
 
 _ENCODERS: dict[type, tuple[MessageType, Callable[[Any], list[bytes]]]] = {
     EventPacket: (MessageType.EVENTS, _body_events),
+    ImuPacket: (MessageType.IMU, _body_imu),
     Pose: (MessageType.POSE, _body_pose),
     Keyframe: (MessageType.KEYFRAME, _body_keyframe),
     MapDelta: (MessageType.MAP_DELTA, _body_map_delta),
@@ -363,6 +389,16 @@ def _decode_events(r: _Reader) -> EventPacket:
     return EventPacket(seq, events, bool(flags & EVENTS_END_OF_STREAM))
 
 
+def _decode_imu(r: _Reader) -> ImuPacket:
+    seq, n, _ = r.struct(_IMU)
+    T = _pose_matrix(r, "T_cam_imu")
+    t = r.array("i8", n, "t")
+    acc = r.array("f8", 3 * n, "acc").reshape(n, 3)
+    gyro = r.array("f8", 3 * n, "gyro").reshape(n, 3)
+    r.done()
+    return ImuPacket(seq, ImuSamples.checked(t, acc, gyro, f"{r.source}: IMU seq {seq}"), T)
+
+
 def _pose_matrix(r: _Reader, name: str) -> np.ndarray:
     T = r.array("f8", 16, name).reshape(4, 4)
     r.finite(T, name)
@@ -448,6 +484,7 @@ def _decode_status(r: _Reader) -> Status:
 
 _DECODERS: dict[MessageType, tuple[type, Callable[[_Reader], Any]]] = {
     MessageType.EVENTS: (EventPacket, _decode_events),
+    MessageType.IMU: (ImuPacket, _decode_imu),
     MessageType.POSE: (Pose, _decode_pose),
     MessageType.KEYFRAME: (Keyframe, _decode_keyframe),
     MessageType.MAP_DELTA: (MapDelta, _decode_map_delta),
