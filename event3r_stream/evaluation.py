@@ -110,7 +110,7 @@ class PairSpec:
     gaps: tuple[int, ...] = (1, 2, 4)  # window index differences
     stride: int = 2  # first windows every this many windows
     min_events: int = 200
-    layout: bool = False  # also the layout test (four more predictions per pair, see layout_test)
+    layout: bool = False  # also the layout test on the pairs of the first gap (see layout_test)
     shuffle_seed: int = 0
 
 
@@ -148,7 +148,7 @@ def windows_with_truth(rec: Recording, vox: Voxelizer, min_events: int,
 
 def evaluate_pairs(predictor, rec: Recording, spec: PairSpec = PairSpec()) -> dict[str, Any]:
     """Two-view depth and relative-pose errors of ``predictor`` on ``rec`` (see module docstring),
-    with ``spec.layout`` also the :func:`layout_test` on the same pairs."""
+    with ``spec.layout`` also the :func:`layout_test` on the pairs of the first gap."""
     from .mapping import geometry
 
     noise = geometry.PairNoise(min_conf=1.0)  # every pixel, weighted by confidence (as the pipeline)
@@ -195,8 +195,8 @@ def evaluate_pairs(predictor, rec: Recording, spec: PairSpec = PairSpec()) -> di
             "trans_dir_deg_median": float(np.nanmedian([r["trans_dir_deg"] for r in rel])),
             "pairs": len(rel),
         }
-    if spec.layout:
-        out["layout"] = layout_test(predictor, wins, pairs)
+    if spec.layout:  # four more predictions a pair: on the first gap's pairs only
+        out["layout"] = layout_test(predictor, wins, [(a, b) for a, b in pairs if b - a == spec.gaps[0]])
     return out
 
 

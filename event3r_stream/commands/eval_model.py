@@ -26,7 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("out/eval-model"), help="report folder")
     p.add_argument("--gaps", default="1,2,4", help="window gaps of the evaluated pairs (default 1,2,4)")
     p.add_argument("--no-layout-test", dest="layout", action="store_false",
-                   help="skip the layout test (flipped, rotated, time-shuffled and empty input: 4x the predictions)")
+                   help="skip the layout test (flipped, rotated, time-shuffled and empty input on the pairs of the "
+                        "first gap: 4 more predictions each)")
 
 
 def sequences(paths: list[Path]) -> list[Path]:
