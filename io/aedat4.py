@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, first_line
 from ..imu import ImuSamples
 
 MAGIC = b"#!AER-DAT4.0\r\n"
@@ -55,6 +55,30 @@ def read_imu(path: Path) -> ImuSamples | None:
         table[:, 0].astype(np.int64), table[:, 2:5] * DV_GRAVITY, np.deg2rad(table[:, 5:8]), str(path),
         place=lambda i: f"IMU sample {i} (packet {int(np.searchsorted(n_before, i, side='right')) - 1})",
     )
+
+
+def check_container(path: Path) -> None:
+    """InputError unless ``path`` has a readable AEDAT4 header and every packet's stated size fits in
+    the file (faery allocates what a packet states before reading it, and aborts the process on
+    some damaged headers). Reads the header and 8 bytes per packet."""
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(len(MAGIC) + 4)
+        header_size = struct.unpack_from("<i", head, len(MAGIC))[0] if len(head) == len(MAGIC) + 4 else -1
+        if not 8 <= header_size <= size - len(head):
+            raise InputError(path, f"AEDAT4 header size {header_size} does not fit in the file", f"byte {len(MAGIC)}")
+        data = head + fh.read(header_size)
+        try:
+            _, table_pos, _ = _header(data)
+        except (struct.error, IndexError, UnicodeDecodeError, ValueError) as exc:
+            raise InputError(path, f"damaged AEDAT4 header ({first_line(exc)})", f"byte {len(MAGIC)}") from None
+        pos, end = len(data), table_pos if 0 < table_pos <= size else size
+        while pos + 8 <= end:
+            fh.seek(pos)
+            _, packet = struct.unpack("<ii", fh.read(8))
+            if packet < 0 or pos + 8 + packet > size:
+                raise InputError(path, f"packet of {packet} bytes runs past the end of the file", f"byte {pos}")
+            pos += 8 + packet
 
 
 def _header(data: bytes) -> tuple[str, int, str]:

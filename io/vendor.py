@@ -15,7 +15,7 @@ import numpy as np
 
 from ..errors import InputError, first_line
 from ..imu import ImuSamples
-from .aedat4 import read_imu
+from .aedat4 import check_container, read_imu
 from .recording import StreamedRecording, require_nonempty_file
 
 MAGIC = {"aedat": b"#!AER-DAT4.0\r\n", "es": b"Event Stream"}
@@ -69,11 +69,15 @@ class Aedat4Recording(FaeryRecording):
     suffixes = (".aedat4", ".aedat")
     _imu: ImuSamples | None = None
 
+    def __init__(self, path: str | Path):
+        require_nonempty_file(Path(path))
+        check_container(Path(path))  # faery trusts packet sizes and aborts the process on some headers
+        super().__init__(path)
+
     def imu_raw(self) -> ImuSamples | None:
         if self._imu is None:
             self._imu = read_imu(self.path)
         return self._imu
-
 
     @classmethod
     def sniff(cls, path: Path) -> bool:

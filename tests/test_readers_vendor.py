@@ -45,7 +45,7 @@ def test_raw_header_without_format(tmp_path):
 
 def test_damaged_aedat(tmp_path):
     (tmp_path / "x.aedat4").write_bytes(b"#!AER-DAT4.0\r\n" + b"\xff" * 64)
-    with pytest.raises(InputError, match="cannot decode as aedat4"):
+    with pytest.raises(InputError, match="cannot decode as aedat4|AEDAT4 header"):
         open_recording(tmp_path / "x.aedat4").event_count()
 
 
