@@ -49,8 +49,9 @@ class ImuSamples:
 
         ``source`` names the file (or packet) and ``place(i)`` the place of sample ``i`` in it
         (``"sample i"`` by default; a text reader passes ``lambda i: f"line {i + 1}"``). Checked:
-        shapes (3 columns each), finite values, strictly increasing ``t``, and an accelerometer
-        in g instead of m/s^2 (by its median norm).
+        shapes (3 columns each), finite values, strictly increasing ``t``, an accelerometer
+        in g instead of m/s^2 (by its median norm), and accelerometer and gyroscope swapped
+        (gravity's norm in the gyroscope).
         """
         t = np.asarray(t)
         acc, gyro = np.asarray(acc), np.asarray(gyro)
@@ -77,18 +78,23 @@ class ImuSamples:
                 i = int(np.argmax(back)) + 1
                 what = "repeated" if t[i] == t[i - 1] else "not increasing"
                 raise InputError(source, f"IMU timestamp t={t[i]} us {what} (previous t={t[i - 1]} us)", place(i))
-        acc = acc.astype(np.float64)
+        acc, gyro = acc.astype(np.float64), gyro.astype(np.float64)
         if n:
             median = float(np.median(np.linalg.norm(acc, axis=1)))
+            spin = float(np.median(np.linalg.norm(gyro, axis=1)))
             lo, hi = _G_UNITS_BAND
+            span = f"{place(0)} to {place(n - 1)}"
             if lo <= median <= hi:
                 raise InputError(
                     source,
                     f"the accelerometer reads in g, not m/s^2 (median |acc| = {median:.2f}, "
-                    f"expected about {GRAVITY}); multiply it by {GRAVITY}",
-                    f"{place(0)} to {place(n - 1)}",
-                )
-        return cls(t, acc, gyro.astype(np.float64))
+                    f"expected about {GRAVITY}); multiply it by {GRAVITY}", span)
+            if median < lo and 0.7 * GRAVITY < spin < 1.3 * GRAVITY:
+                raise InputError(
+                    source,
+                    f"the accelerometer and gyroscope columns look swapped (median |acc| = {median:.2f}, "
+                    f"|gyro| = {spin:.2f}: gravity is in the gyroscope)", span)
+        return cls(t, acc, gyro)
 
     @classmethod
     def empty(cls) -> "ImuSamples":

@@ -37,6 +37,7 @@ def test_checked_accepts_and_converts():
     ("repeated", "repeated", "sample 5"),
     ("columns", "2 columns, expected 3", None),
     ("g", "reads in g", "sample 0 to sample 99"),
+    ("swapped", "look swapped", "sample 0 to sample 99"),
 ])
 def test_checked_rejects(case, message, where):
     t, acc, gyro = _rest()
@@ -50,6 +51,8 @@ def test_checked_rejects(case, message, where):
         acc = acc[:, :2]
     elif case == "g":
         acc = acc / GRAVITY
+    elif case == "swapped":
+        acc, gyro = gyro, acc
     with pytest.raises(InputError) as err:
         ImuSamples.checked(t, acc, gyro, "imu.txt")
     text = str(err.value)
