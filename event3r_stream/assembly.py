@@ -19,11 +19,12 @@ from .events import Events
 from .frontend.geometric import GeometricSource
 from .frontend.network import NetworkSource
 from .fused import FusedConfig, FusedReconstruction
+from .imu import ImuCalibration
 from .mapping.fusion import FusionConfig, FusionMap
 from .mapping.geometry import depth_to_pointmap
 from .mapping.sim3 import Sim3
 from .pipeline import Reconstruction, TrackingConfig
-from .runner import Runner, RunSettings
+from .runner import ImuInput, Runner, RunSettings
 from .voxel import Voxelizer
 from .windowing import EventWindow, Windower
 
@@ -44,10 +45,11 @@ def load_model(cfg: dict[str, Any]):
     return Predictor.from_checkpoint(path, device=model.get("device", "auto"))
 
 
-def build_reconstruction(cfg: dict[str, Any], camera: Camera, predictor, rectify_map=None
-                         ) -> tuple[Voxelizer, Reconstruction | FusedReconstruction]:
+def build_reconstruction(cfg: dict[str, Any], camera: Camera, predictor, rectify_map=None,
+                         imu: ImuCalibration | None = None) -> tuple[Voxelizer, Reconstruction | FusedReconstruction]:
     """The voxelizer at the model's grid for ``camera`` and the loop that ``[frontend] mode`` names,
-    its keyframe pointmaps on that grid."""
+    its keyframe pointmaps on that grid; ``imu``: the calibration of the source's IMU, if it has one
+    (the geometric front end uses it; the network-only loop does not)."""
     mc = predictor.config
     vox = Voxelizer(camera, bins=mc.bins, size=(mc.width, mc.height), rectify_map=rectify_map)
     size = (mc.width, mc.height)
@@ -57,7 +59,7 @@ def build_reconstruction(cfg: dict[str, Any], camera: Camera, predictor, rectify
     tracking = cfg.get("tracking", {})
     network = None if fused.mode == "geometric" else NetworkSource(
         predictor, float(tracking.get("min_conf", 1.0)), int(tracking.get("fit_stride", 2)))
-    geometric = GeometricSource(camera, fused.geometric, rectify_map)
+    geometric = GeometricSource(camera, fused.geometric, rectify_map, imu=imu)
     return vox, FusedReconstruction(geometric, network, vox.grid_camera.K, size, vox.grid, fused)
 
 
@@ -106,12 +108,16 @@ def build_runner(
     progress=None,
     origin_us: int | None = None,
     viewer_path: Path | None = None,
+    imu: ImuInput | None = None,
 ) -> Runner:
     """The runner for one sensor: voxelizer at the model's grid, windower, reconstruction.
 
-    Windows start at ``origin_us + k * stride`` (default: the first event's time)."""
+    Windows start at ``origin_us + k * stride`` (default: the first event's time). ``imu``: the
+    source's IMU, used by the geometric front end (``[frontend.inertial] enabled``)."""
     predictor = predictor if predictor is not None else load_model(cfg)
-    vox, recon = build_reconstruction(cfg, camera, predictor, rectify_map)
+    vox, recon = build_reconstruction(cfg, camera, predictor, rectify_map, None if imu is None else imu.calibration)
+    if not isinstance(recon, FusedReconstruction) or recon.geo.odometry.inertial is None:
+        imu = None
     w = cfg.get("window", {})
     windower = Windower(dt_us=int(round(w.get("dt_ms", 50.0) * 1000)),
                         stride_us=int(round(w.get("stride_ms", w.get("dt_ms", 50.0)) * 1000)),
@@ -124,4 +130,5 @@ def build_runner(
         from .io.viewer import RerunRecording
 
         viewer = RerunRecording(viewer_path, vox.grid_camera.K, recon.size)
-    return Runner(recon, vox, windower, out_dir, settings, publisher=publisher, progress=progress, viewer=viewer)
+    return Runner(recon, vox, windower, out_dir, settings, publisher=publisher, progress=progress, viewer=viewer,
+                  imu=imu)

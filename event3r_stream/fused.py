@@ -31,6 +31,7 @@ from .camera import GridFit
 from .frontend.geometric import GeometricConfig, GeometricSource
 from .frontend.network import NetworkSource
 from .frontend.weights import SourceWeights, WeightsConfig
+from .imu import ImuSamples
 from .mapping import densify, geometry
 from .mapping.fusion import FusionConfig, FusionMap
 from .mapping.odometry import HELD, KEYFRAME as ODO_KEYFRAME, LOST
@@ -77,6 +78,7 @@ class Prepared:
 
     frame: np.ndarray
     encoded: Any | None
+    imu: ImuSamples | None = None  # the IMU samples that came with the window
 
 
 @dataclass
@@ -114,19 +116,26 @@ class FusedReconstruction:
 
     # --- the loop ------------------------------------------------------------------------
 
-    def encode(self, vox: np.ndarray, window: EventWindow) -> Prepared:
+    def encode(self, vox: np.ndarray, window: EventWindow, imu: ImuSamples | None = None) -> Prepared:
         """The window's frame and encoding: keyframe-independent, so the runner's encoder thread
-        makes them for the next window while ``step`` runs."""
-        return Prepared(self.geo.frame(window), None if self.net is None else self.net.encode(vox))
+        makes them for the next window while ``step`` runs. ``imu``: the samples since the last
+        window's, to its end (they turn a compensated frame; ``step`` hands them to the odometry)."""
+        return Prepared(self.geo.frame(window, imu), None if self.net is None else self.net.encode(vox), imu)
 
     def step(self, vox: np.ndarray, t_s: float, index: int, encoded: Prepared) -> WindowPose:
         """Process one window (``encoded``: its :meth:`encode`) at its centre-bin time ``t_s``."""
         if self.net is not None:
             self._remember(t_s, vox, encoded.encoded)
+        if encoded.imu is not None:
+            self.geo.add_imu(encoded.imu)
         r = self.geo.observe(t_s, encoded.frame)
         moved: tuple[int, ...] = ()
+        if r.aligned is not None:
+            self._align(r.aligned)
         if r.new_keyframe is not None:
             moved = self._keyframes_from_odometry(r.moved)
+            if r.aligned is not None:
+                moved = tuple(sorted(set(moved) | set(self.keyframes) - {r.new_keyframe}))
         if r.status == ODO_KEYFRAME:
             status = KEYFRAME
         elif r.status == HELD:
@@ -142,9 +151,9 @@ class FusedReconstruction:
         anchor = None
         T_wc = r.T_wc
         if r.keyframe in self.keyframes:
-            T_kc = np.linalg.inv(self.geo.odometry.keyframes[r.keyframe].T_wc) @ r.T_wc
-            anchor = (r.keyframe, T_kc)
-            T_wc = (self.graph.pose(r.keyframe) @ Sim3(T_kc[:3, :3], T_kc[:3, 3], 1.0)).T_wc
+            S_kc = self.geo.odometry.relative_sim(r.keyframe, r.T_wc)  # in the keyframe's unit, s = 1
+            anchor = (r.keyframe, S_kc.T_wc)
+            T_wc = (self.graph.pose(r.keyframe) @ S_kc).T_wc
         return WindowPose(index, t_s, T_wc, max(r.keyframe, 0), float(r.inliers), status, moved, anchor, revised)
 
     def _revise_unanchored(self, kf: int, index: int, t_s: float) -> tuple[tuple[int, int, np.ndarray], ...]:
@@ -165,8 +174,7 @@ class FusedReconstruction:
         between = [(i, t) for i, t in pending if t0 <= t <= t1 and t1 > t0]
         if not between:
             return ()
-        odo = self.geo.odometry.keyframes
-        T_01 = np.linalg.inv(odo[first].T_wc) @ odo[later[0]].T_wc
+        T_01 = self.geo.odometry.relative_sim(first, later[0]).T_wc  # in the first's unit
         T = interpolate(tum_rows([t0, t1], np.stack([np.eye(4), T_01])), [t for _, t in between])
         return tuple((i, first, T_kc) for (i, _), T_kc in zip(between, T))
 
@@ -201,12 +209,12 @@ class FusedReconstruction:
         prev = [p for p in sorted(self.keyframes) if p < k]
         if prev:
             p = prev[-1]
-            S_pk = self.graph.pose(p) @ Sim3.from_pose(np.linalg.inv(self.geo.odometry.keyframes[p].T_wc) @ odo.T_wc, 1.0)
+            S_pk = self.graph.pose(p) @ self.geo.odometry.relative_sim(p, k)
             self.graph.add_keyframe(k, S_pk)
             S, sig = self.geo.factor(p, k)
             self._odometry_factor[k] = (p, self._add_factor("geometric", p, k, S, sig, robust=False))
         else:
-            self.graph.add_keyframe(k, Sim3.from_pose(odo.T_wc, 1.0))
+            self.graph.add_keyframe(k, Sim3.from_pose(odo.T_wc, odo.unit))
         pts, conf, ba_prev = self._pointmap(k, prev[-self.config.covisibility:] if prev else [])
         if self.fmap is None:
             depth = np.nanmedian(pts[..., 2]) if np.isfinite(pts[..., 2]).any() else 1.0
@@ -219,6 +227,18 @@ class FusedReconstruction:
             except ValueError:
                 continue
             self._add_factor("network", p, k, rel.S, rel.sigmas, robust=True)
+
+    def _align(self, G: Sim3) -> None:
+        """The odometry mapped its world by ``G`` (metric and gravity-aligned with the IMU): so do
+        the graph and the map, whose voxels keep their size relative to the scene."""
+        self.graph.transform(G)
+        if self.fmap is None:
+            return
+        old = self.fmap
+        self.fmap = FusionMap(FusionConfig(**{**old.config.__dict__, "voxel_size": old.config.voxel_size * G.s}))
+        for kf in sorted(old.keyframes):
+            pts, conf, _ = old.keyframe(kf)
+            self.fmap.add_keyframe(kf, pts, conf, self.graph.pose(kf))
 
     def _pointmap(self, k: int, previous: list[int]) -> tuple[np.ndarray, np.ndarray, dict]:
         """Keyframe ``k``'s stored pointmap (its frame, world units) and the pairs with ``previous``."""
@@ -345,5 +365,5 @@ class FusedReconstruction:
 
     def summary(self) -> dict[str, Any]:
         """What the run's summary reports about the sources: their counts and learned noise scales."""
-        return {"mode": self.config.mode, "odometry": dict(self.geo.odometry.counts),
+        return {"mode": self.config.mode, "odometry": self.geo.odometry.summary(),
                 "tracker": dict(self.geo.tracker.stats), "noise_scale": self.weights.summary()}

@@ -109,10 +109,10 @@ class Reconstruction:
 
     # --- the loop ------------------------------------------------------------------------
 
-    def encode(self, vox: np.ndarray, window: Any = None) -> Any:
-        """The window's encoding (the network's encoder only; ``window``, the events, is not needed).
-        It reads no state of the loop, so a runner may call it from another thread, for the next
-        window while ``step`` runs."""
+    def encode(self, vox: np.ndarray, window: Any = None, imu: Any = None) -> Any:
+        """The window's encoding (the network's encoder only; ``window``, the events, and ``imu``,
+        its IMU samples, are not needed: this loop uses neither). It reads no state of the loop,
+        so a runner may call it from another thread, for the next window while ``step`` runs."""
         return self.model.encode(vox)
 
     def step(self, vox: np.ndarray, t_s: float, index: int, encoded: Any | None = None) -> WindowPose:

@@ -40,6 +40,7 @@ from threadpoolctl import threadpool_limits
 from . import interrupts
 from .camera import GridFit
 from .events import Events
+from .imu import ImuCalibration, ImuSamples
 from .io import outputs
 from .pipeline import KEYFRAME, WindowPose
 from .mapping.sim3 import Sim3
@@ -102,6 +103,27 @@ class RunSettings:
     delta_every: int = 4  # publish map deltas every this many windows (and at the end)
 
 
+class ImuInput:
+    """The IMU that goes with an event source: its calibration, and its samples handed out up
+    to a time, each once (a recording's array here; a live source gives its own ``until``)."""
+
+    def __init__(self, calibration: ImuCalibration, until: Callable[[int], ImuSamples]):
+        self.calibration = calibration
+        self.until = until
+
+    @classmethod
+    def from_samples(cls, samples: ImuSamples, calibration: ImuCalibration) -> "ImuInput":
+        """Over all of a recording's samples (in the events' time base)."""
+        start = [int(samples.t[0]) if len(samples) else 0]
+
+        def until(t_us: int) -> ImuSamples:
+            part = samples.window(start[0], t_us)
+            start[0] = max(start[0], t_us)
+            return part
+
+        return cls(calibration, until)
+
+
 class Runner:
     """Joins a source of event chunks to the reconstruction and the sinks."""
 
@@ -115,11 +137,14 @@ class Runner:
         publisher: Any | None = None,
         progress: Callable[[int, float], None] | None = None,
         viewer: Any | None = None,
+        imu: ImuInput | None = None,
     ):
         """``publisher`` is an :class:`event3r_stream.io.transport.RunPublisher` (or None),
         ``viewer`` an :class:`event3r_stream.io.viewer.RerunRecording` (or None);
-        ``progress(windows, stream_s)`` is called after every window."""
+        ``progress(windows, stream_s)`` is called after every window; ``imu``: the source's IMU,
+        its samples up to each window's end handed to the reconstruction with the window."""
         self.recon = recon
+        self.imu = imu
         self.voxelizer = voxelizer
         self.windower = windower
         self.out = Path(out_dir)
@@ -166,7 +191,8 @@ class Runner:
                 window, queued_at = item
                 t0 = time.perf_counter()
                 vox = self.voxelizer(window.events, window.t0_us, window.dt_us)
-                enc = self.recon.encode(vox, window)
+                imu = None if self.imu is None else self.imu.until(window.t_end_us)
+                enc = self.recon.encode(vox, window, imu)
                 self.encoded.put((window, queued_at, vox, enc, time.perf_counter() - t0), self.stop)
         except BaseException as exc:  # noqa: BLE001 - handed to the consumer thread
             self._source_error = self._source_error or exc

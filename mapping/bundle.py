@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from .inertial import InertialTerms
+
 
 @dataclass(frozen=True)
 class BundleConfig:
@@ -62,14 +64,16 @@ def reprojection_errors(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarra
 
 def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], obs: Observations,
                   K: np.ndarray, fixed: set[int], config: BundleConfig = BundleConfig(),
-                  scale_anchor: tuple[int, int] | None = None
+                  scale_anchor: tuple[int, int] | None = None, inertial: InertialTerms | None = None
                   ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
     """Refine the keyframe poses ``T_wc`` (4x4) and landmark ``points`` (3,) from ``obs``.
 
     Returns the refined poses (fixed ones unchanged) and points. Every observed keyframe and
     landmark must be in ``T_wc`` / ``points``; ``fixed`` must hold at least two keyframes seeing
     common landmarks, or one keyframe and a ``scale_anchor`` ``(a, b)`` whose centre distance is kept;
-    otherwise the monocular problem keeps a scale freedom.
+    otherwise the monocular problem keeps a scale freedom. With ``inertial`` (IMU factors between
+    its keyframes, which set the scale) one fixed keyframe is enough; its velocities and biases
+    are updated in place with the solution.
     """
     cal = gtsam.Cal3_S2(float(K[0, 0]), float(K[1, 1]), float(K[0, 1]), float(K[0, 2]), float(K[1, 2]))
     pix = gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma)
@@ -93,6 +97,8 @@ def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], ob
         values.insert(_L(j), np.asarray(X, dtype=np.float64))
     for kf, lm, uv in zip(obs.kf.tolist(), obs.lm.tolist(), obs.uv.astype(np.float64)):
         graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, noise, _X(kf), _L(lm), cal))
+    if inertial is not None:
+        inertial.add_to(graph, values, _X)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(config.iterations)
     try:
@@ -101,6 +107,8 @@ def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], ob
         return dict(T_wc), dict(points)
     poses = {kf: (T_wc[kf] if kf in fixed else result.atPose3(_X(kf)).matrix()) for kf in T_wc}
     pts = {j: result.atPoint3(_L(j)) for j in points}
+    if inertial is not None:
+        inertial.velocity, inertial.bias = inertial.read(result)
     if scale_anchor is not None:
         _rescale_about(poses, pts, scale_anchor, dist, fixed)
     return poses, pts

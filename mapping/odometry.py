@@ -21,9 +21,19 @@ whether the window became a keyframe. No trained weight is involved.
 * **Failures are counted, never raised**: a window with too few tracks keeps the last pose
   (``HELD``: pauses with no events, textureless views); PnP that fails re-initialises from the
   last pose with the old scale (``LOST``).
+* **With an IMU** (``mapping.inertial``): once a map has ``init_keyframes`` keyframes, the
+  visual-inertial initialisation finds gravity, the metric scale, the velocities and the gyro
+  bias, and the whole odometry world is mapped once by that similarity (the step's ``aligned``);
+  from then on the local bundle adjustment holds IMU factors between consecutive keyframes (the
+  scale needs no anchor, and a reset map stays tied to the old one through them), tracking is
+  predicted by the IMU, and held windows are carried by it. Before that the gyroscope turns held
+  windows.
 
 Poses are ``T_wc`` 4x4 in the odometry's world: the first reference frame's camera is the
-origin (or ``origin`` if given), in the units fixed at initialisation.
+origin (or ``origin`` if given), in the units fixed at initialisation (metres, z up, after the
+visual-inertial initialisation). Each keyframe keeps the unit it was made in (``unit``: world
+units per own unit), so that what was measured in it (its landmarks' depth, relative poses) is
+stated in its own unit: :meth:`relative_sim`, :meth:`keyframe_landmarks`.
 """
 
 from __future__ import annotations
@@ -33,8 +43,11 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+import gtsam
+
 from .bundle import BundleConfig, Observations, bundle_adjust, reprojection_errors
-from .sim3 import so3_log
+from .inertial import Inertial, InertialTerms, initialise, make_bias
+from .sim3 import Sim3, so3_log
 
 # What a window's geometric pose is based on.
 INIT, ROTATION, TRACKED, KEYFRAME, HELD, LOST = "init", "rotation", "tracked", "keyframe", "held", "lost"
@@ -71,6 +84,7 @@ class OdometryResult:
     outliers: np.ndarray  # track ids found wrong (for the tracker to drop)
     new_keyframe: int | None = None
     moved: tuple[int, ...] = ()  # keyframes whose pose the bundle adjustment changed
+    aligned: Sim3 | None = None  # the similarity the visual-inertial initialisation applied to the world
 
 
 @dataclass
@@ -83,6 +97,9 @@ class OdoKeyframe:
     ids: np.ndarray  # track ids seen (int64)
     uv: np.ndarray  # their undistorted pixels (N, 2)
     landmarks_seen: int = 0  # tracked landmarks when it was made
+    unit: float = 1.0  # world units per the keyframe's own unit (changes when the world is made metric)
+    velocity: np.ndarray | None = None  # with an IMU: world velocity (m/s) and bias [acc, gyro]
+    bias: np.ndarray | None = None
 
 
 def _bearings(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -144,9 +161,14 @@ def _inverse(T: np.ndarray) -> np.ndarray:
 class Odometry:
     """Keyframe-based monocular odometry (see the module docstring)."""
 
-    def __init__(self, K: np.ndarray, config: OdometryConfig = OdometryConfig(), origin: np.ndarray | None = None):
+    def __init__(self, K: np.ndarray, config: OdometryConfig = OdometryConfig(), origin: np.ndarray | None = None,
+                 inertial: Inertial | None = None):
         self.K = np.asarray(K, dtype=np.float64)
         self.config = config
+        self.inertial = inertial
+        self.vi: dict | None = None  # the visual-inertial initialisation's figures, once made
+        self._map_start = 0  # first keyframe of the current map (since the last LOST)
+        self._propagation: tuple[int, float, gtsam.PreintegratedCombinedMeasurements] | None = None
         self.keyframes: dict[int, OdoKeyframe] = {}
         self.landmarks: dict[int, np.ndarray] = {}  # track id -> world point
         self.retired: dict[int, np.ndarray] = {}  # landmarks of maps given up on LOST (their keyframes keep them)
@@ -181,8 +203,14 @@ class Odometry:
         return self._initialise(t_s, ids, uv)
 
     def _held(self, t_s: float) -> OdometryResult:
-        """Too few tracks: no measurement. No events usually means no motion, so the pose stays."""
-        self._advance(t_s, self._T)
+        """Too few tracks: no measurement. No events usually means no motion, so the pose stays,
+        unless an IMU says otherwise: its propagation once initialised, else the gyro's rotation."""
+        T = self._imu_pose(t_s)
+        if T is None:
+            T = self._T.copy()
+            if self.inertial is not None and self._t is not None and self.inertial.covers(self._t, t_s):
+                T[:3, :3] = T[:3, :3] @ self.inertial.rotation(self._t, t_s, self.gyro_bias)
+        self._advance(t_s, T)
         self._prev_T = self._T.copy()  # and the velocity is forgotten
         self.counts[HELD] += 1
         return OdometryResult(self._T.copy(), HELD, self._current, 0, np.zeros(0, np.int64))
@@ -192,7 +220,10 @@ class Odometry:
         self._T, self._t = np.asarray(T, dtype=np.float64), t_s
 
     def predicted(self, t_s: float) -> np.ndarray:
-        """The constant-velocity prediction of the pose at ``t_s``."""
+        """The prediction of the pose at ``t_s``: the IMU's once initialised, else constant velocity."""
+        T = self._imu_pose(t_s)
+        if T is not None:
+            return T
         if self._prev_t is None or self._t is None or self._t <= self._prev_t:
             return self._T.copy()
         a = (t_s - self._t) / (self._t - self._prev_t)
@@ -202,6 +233,86 @@ class Odometry:
         step[:3, :3] = cv2.Rodrigues(w)[0]
         step[:3, 3] = D[:3, 3] * a
         return self._T @ step
+
+    # --- the IMU --------------------------------------------------------------------------
+
+    def add_imu(self, samples) -> None:
+        """IMU samples (:class:`~event3r_stream.imu.ImuSamples`) up to the next window's end."""
+        if self.inertial is not None:
+            self.inertial.add(samples)
+
+    @property
+    def gyro_bias(self) -> np.ndarray:
+        """The gyroscope bias estimate (zero until the visual-inertial initialisation)."""
+        kf = self.keyframes.get(self._current)
+        if kf is not None and kf.bias is not None:
+            return kf.bias[3:]
+        return np.zeros(3) if self.vi is None else np.asarray(self.vi["initial_bias"][3:])
+
+    def _imu_state(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The pose and velocity at ``t_s`` propagated by the IMU from the current keyframe's
+        state (None before the visual-inertial initialisation or across an IMU gap)."""
+        kf = self.keyframes.get(self._current)
+        if self.vi is None or kf is None or kf.velocity is None or not self.inertial.covers(kf.t_s, t_s):
+            return None
+        key = (kf.id, kf.bias.tobytes())
+        if self._propagation is None or self._propagation[0] != key or self._propagation[1] > t_s:
+            self._propagation = (key, kf.t_s, gtsam.PreintegratedCombinedMeasurements(self.inertial.params, make_bias(kf.bias)))
+        _, t_reached, pim = self._propagation
+        for acc, gyro, dt in self.inertial.held(t_reached, t_s):
+            pim.integrateMeasurement(acc, gyro, dt)
+        self._propagation = (key, max(t_reached, t_s), pim)
+        nav = pim.predict(gtsam.NavState(gtsam.Pose3(kf.T_wc), kf.velocity), make_bias(kf.bias))
+        return nav.pose().matrix(), np.asarray(nav.velocity())
+
+    def _imu_pose(self, t_s: float) -> np.ndarray | None:
+        state = self._imu_state(t_s)
+        return None if state is None else state[0]
+
+    def _initialise_inertial(self) -> Sim3 | None:
+        """Try the visual-inertial initialisation on the current map's last keyframes; on success
+        map the whole world by its similarity, refine the keyframes with the IMU in the bundle
+        adjustment, and return the similarity."""
+        if self.inertial is None or self.vi is not None:
+            return None
+        ic = self.inertial.config
+        ids = [k for k in sorted(self.keyframes) if k >= self._map_start][-ic.init_max_keyframes:]
+        if len(ids) < ic.init_keyframes or self.keyframes[ids[-1]].t_s - self.keyframes[ids[0]].t_s < ic.init_min_span_s:
+            return None
+        init = initialise(self.inertial, ids, [self.keyframes[k].t_s for k in ids], [self.keyframes[k].T_wc for k in ids])
+        if init is None:
+            return None
+        G = Sim3(init.R, np.zeros(3), init.scale)
+        self._map_world(G)
+        for k in ids:
+            self.keyframes[k].velocity = init.velocities[k]
+            self.keyframes[k].bias = init.bias.copy()
+        self.vi = {"t_s": self.keyframes[ids[-1]].t_s, "keyframes": len(ids), "scale": init.scale,
+                   "gravity_error": init.gravity_error, "initial_bias": init.bias.tolist()}
+        self._local_bundle(ids[-1], chain=ids, first_bias_prior=True)
+        return G
+
+    def _map_world(self, G: Sim3) -> None:
+        """Apply the similarity ``x -> s R x`` to every pose, landmark and world ray."""
+        def pose(T: np.ndarray) -> np.ndarray:
+            out = np.eye(4)
+            out[:3, :3] = G.R @ T[:3, :3]
+            out[:3, 3] = G.s * (G.R @ T[:3, 3])
+            return out
+
+        for kf in self.keyframes.values():
+            kf.T_wc = pose(kf.T_wc)
+            kf.unit *= G.s
+        for store in (self.landmarks, self.retired):
+            for j, X in store.items():
+                store[j] = G.s * (G.R @ X)
+        self._rays = {j: G.R @ f for j, f in self._rays.items()}
+        self._T, self._prev_T = pose(self._T), pose(self._prev_T)
+        if self._ref is not None:
+            t, T, ids, uv = self._ref
+            self._ref = (t, pose(T), ids, uv)
+        if self._scale_hint is not None:
+            self._scale_hint *= G.s
 
     # --- initialisation -------------------------------------------------------------------
 
@@ -254,7 +365,12 @@ class Odometry:
 
     def _rotation_result(self, t_s: float, T: np.ndarray, inliers: int, outliers: np.ndarray,
                          ids: np.ndarray, uv: np.ndarray) -> OdometryResult:
-        """A window placed by rotation alone; its new tracks get world rays from this rotation."""
+        """A window placed by rotation alone (and the IMU's position once initialised: a map
+        starting again); its new tracks get world rays from this rotation."""
+        T_imu = self._imu_pose(t_s)
+        if T_imu is not None:
+            T = T.copy()
+            T[:3, 3] = T_imu[:3, 3]
         f_w = _bearings(uv, self.K) @ T[:3, :3].T
         for j, f in zip(ids.tolist(), f_w):
             self._rays.setdefault(j, f)
@@ -325,10 +441,13 @@ class Odometry:
             self.keyframes[n].landmarks_seen = int(mask.sum())
             self._triangulate(n)
             moved = self._local_bundle(n)
+            aligned = self._initialise_inertial()
+            if aligned is not None:
+                moved = list(self.keyframes)
             self._T = self.keyframes[n].T_wc.copy()
             self.counts[KEYFRAME] += 1
             return OdometryResult(self._T.copy(), KEYFRAME, n, int(mask.sum()), outliers, new_keyframe=n,
-                                  moved=tuple(k for k in moved if k != n))
+                                  moved=tuple(k for k in moved if k != n), aligned=aligned)
         self.counts[TRACKED] += 1
         return OdometryResult(T_wc, TRACKED, self._current, int(mask.sum()), outliers)
 
@@ -353,6 +472,7 @@ class Odometry:
         self._advance(t_s, T)
         self._ref = (t_s, T.copy(), ids, uv)
         self._rays = {}
+        self._map_start = max(self.keyframes, default=-1) + 1
         self.counts[LOST] += 1
         return OdometryResult(T.copy(), LOST, self._current, 0, np.zeros(0, np.int64))
 
@@ -366,7 +486,11 @@ class Odometry:
 
     def _add_keyframe(self, t_s: float, T_wc: np.ndarray, ids: np.ndarray, uv: np.ndarray) -> int:
         n = max(self.keyframes, default=-1) + 1
-        self.keyframes[n] = OdoKeyframe(n, t_s, np.asarray(T_wc, dtype=np.float64).copy(), ids.copy(), uv.copy())
+        kf = OdoKeyframe(n, t_s, np.asarray(T_wc, dtype=np.float64).copy(), ids.copy(), uv.copy())
+        state = self._imu_state(t_s)
+        if state is not None:  # the IMU's velocity and the bias of the keyframe before
+            kf.velocity, kf.bias = state[1], self.keyframes[self._current].bias.copy()
+        self.keyframes[n] = kf
         self._current = n
         return n
 
@@ -395,10 +519,12 @@ class Odometry:
                 self.landmarks[int(j)] = x
             fresh[ib[good]] = False
 
-    def _local_bundle(self, n: int) -> list[int]:
-        """Bundle adjustment over the window's keyframes; removes observations that stay bad."""
+    def _local_bundle(self, n: int, chain: list[int] | None = None, first_bias_prior: bool = False) -> list[int]:
+        """Bundle adjustment over the window's keyframes (or over ``chain``); removes observations
+        that stay bad. With the IMU initialised, consecutive keyframes from the one before the
+        window are tied by IMU factors."""
         c = self.config
-        window = self._window(n)
+        window = self._window(n) if chain is None else chain
         lm = self.landmarks
         kf_rows, lm_rows, uv_rows = [], [], []
         for k, kfr in self.keyframes.items():
@@ -418,18 +544,29 @@ class Odometry:
         if len(points_ids) < c.min_pnp_inliers:
             return []
         used = sorted(set(obs.kf.tolist()))
-        fixed = {k for k in used if k not in window}
-        free = [k for k in used if k not in fixed]
+        terms = self._inertial_terms(window, first_bias_prior)
         anchor = None  # fewer than two fixed keyframes: the scale is kept by a range factor
-        if not fixed and len(free) >= 2:
-            fixed, anchor = {free[0]}, (free[0], free[1])
-        elif len(fixed) == 1 and free:
-            anchor = (next(iter(fixed)), free[0])
-        if len(fixed) + (anchor is not None) < 2:
-            return []
+        if terms is not None:  # the IMU holds the scale; the gauge is the keyframe before the window
+            observed = set(used)  # keyframes of an older map in the chain are held where they are
+            used = sorted(observed | set(terms.ids))
+            fixed = {k for k in used if k not in window or k not in observed} or {used[0]}
+            terms.fixed = fixed & set(terms.ids)
+        else:
+            fixed = {k for k in used if k not in window}
+            free = [k for k in used if k not in fixed]
+            if not fixed and len(free) >= 2:
+                fixed, anchor = {free[0]}, (free[0], free[1])
+            elif len(fixed) == 1 and free:
+                anchor = (next(iter(fixed)), free[0])
+            if len(fixed) + (anchor is not None) < 2:
+                return []
         poses = {k: self.keyframes[k].T_wc for k in used}
         points = {int(j): lm[int(j)] for j in points_ids}
-        poses, points = bundle_adjust(poses, points, obs, self.K, fixed, c.bundle, scale_anchor=anchor)
+        poses, points = bundle_adjust(poses, points, obs, self.K, fixed, c.bundle, scale_anchor=anchor,
+                                      inertial=terms)
+        if terms is not None:
+            for k in terms.ids:
+                self.keyframes[k].velocity, self.keyframes[k].bias = terms.velocity[k], terms.bias[k]
         for k, T in poses.items():
             self.keyframes[k].T_wc = T
         lm.update(points)
@@ -438,6 +575,24 @@ class Odometry:
         for j in bad:
             lm.pop(int(j), None)
         return [k for k in used if k not in fixed]
+
+    def _inertial_terms(self, window: list[int], first_bias_prior: bool) -> InertialTerms | None:
+        """The IMU part of a bundle adjustment over ``window``: consecutive keyframes from the one
+        before it, as far back as every keyframe has a state (None before the initialisation)."""
+        if self.vi is None:
+            return None
+        order = sorted(self.keyframes)
+        start = order.index(window[0])
+        ids = order[max(start - 1, 0):order.index(window[-1]) + 1]
+        while ids and self.keyframes[ids[0]].velocity is None:
+            ids = ids[1:]
+        if len(ids) < 2 or any(self.keyframes[k].velocity is None for k in ids):
+            return None
+        kfs = [self.keyframes[k] for k in ids]
+        ic = self.inertial.config
+        return InertialTerms(self.inertial, ids, {k.id: k.t_s for k in kfs}, {k.id: k.velocity for k in kfs},
+                             {k.id: k.bias for k in kfs}, set(),
+                             (ic.bias_acc_sigma, ic.bias_gyro_sigma) if first_bias_prior else None)
 
     # --- results --------------------------------------------------------------------------
 
@@ -457,8 +612,28 @@ class Odometry:
         if not sel.any():
             return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3))
         X = np.stack([x for x in found if x is not None])
-        return kfr.ids[sel], kfr.uv[sel], _in_camera(kfr.T_wc, X)
+        return kfr.ids[sel], kfr.uv[sel], _in_camera(kfr.T_wc, X) / kfr.unit
 
     def relative(self, a: int, b: int) -> np.ndarray:
-        """``T_ab`` (4x4): keyframe b's camera in keyframe a's frame."""
+        """``T_ab`` (4x4, world units): keyframe b's camera in keyframe a's frame."""
         return _inverse(self.keyframes[a].T_wc) @ self.keyframes[b].T_wc
+
+    def relative_sim(self, a: int, T_wc: np.ndarray | int) -> Sim3:
+        """``S_ab`` between keyframe ``a`` and a keyframe id or a pose, in ``a``'s own unit
+        (and ``b``'s, for a keyframe)."""
+        unit_a = self.keyframes[a].unit
+        unit_b = unit_a
+        if isinstance(T_wc, (int, np.integer)):
+            unit_b, T_wc = self.keyframes[int(T_wc)].unit, self.keyframes[int(T_wc)].T_wc
+        T = _inverse(self.keyframes[a].T_wc) @ np.asarray(T_wc)
+        return Sim3(T[:3, :3], T[:3, 3] / unit_a, unit_b / unit_a)
+
+    def summary(self) -> dict:
+        """Counts by status and, with an IMU, the initialisation and the last keyframe's bias."""
+        out: dict = {"counts": dict(self.counts)}
+        if self.inertial is not None:
+            last = self.keyframes.get(self._current)
+            bias = None if last is None or last.bias is None else last.bias
+            out["inertial"] = {"samples": len(self.inertial), "initialised": self.vi is not None, **(self.vi or {}),
+                               **({} if bias is None else {"bias_acc": bias[:3].tolist(), "bias_gyro": bias[3:].tolist()})}
+        return out

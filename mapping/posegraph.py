@@ -73,11 +73,7 @@ class PoseGraph:
     config: PoseGraphConfig = field(default_factory=PoseGraphConfig)
 
     def __post_init__(self) -> None:
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self.config.relinearize_threshold)
-        params.relinearizeSkip = self.config.relinearize_skip
-        params.setFactorization(self.config.factorization)
-        self._isam = gtsam.ISAM2(params)
+        self._isam = self._new_isam()
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         self._pending_ids: list[int] = []
@@ -89,6 +85,13 @@ class PoseGraph:
         self._pending_touched: set[int] = set()
         self._pending_removals: list[int] = []  # ISAM2 indices of replaced factors
         self._next_id = 0
+
+    def _new_isam(self) -> gtsam.ISAM2:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        params.relinearizeSkip = self.config.relinearize_skip
+        params.setFactorization(self.config.factorization)
+        return gtsam.ISAM2(params)
 
     # --- building -----------------------------------------------------------------------------
 
@@ -164,6 +167,27 @@ class PoseGraph:
                 raise ValueError(f"unknown robust kernel {self.config.robust!r} (cauchy or huber)")
             noise = gtsam.noiseModel.Robust.Create(m, noise)
         return gtsam.BetweenFactorSimilarity3(key(f.a), key(f.b), f.measured.to_gtsam(), noise)
+
+    def transform(self, G: Sim3) -> None:
+        """Map the whole graph by ``G`` (every ``S_wk`` becomes ``G S_wk``, the gauge prior too;
+        relative factors are unchanged by it), e.g. once the world is made metric and
+        gravity-aligned. ISAM2 is rebuilt from the factors: a one-off cost."""
+        self.update()
+        poses = self.poses()
+        self._isam = self._new_isam()
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        kf0, S0 = self._prior
+        self._prior = (kf0, G @ S0)
+        graph.add(gtsam.PriorFactorSimilarity3(key(kf0), (G @ S0).to_gtsam(),
+                                               gtsam.noiseModel.Diagonal.Sigmas(_sigmas(self.config.prior_sigmas))))
+        fids = list(self._factors)
+        for fid in fids:
+            graph.add(self._gtsam_factor(self._factors[fid]))
+        for kf, S in poses.items():
+            values.insert(key(kf), (G @ S).to_gtsam())
+        result = self._isam.update(graph, values)
+        for fid, idx in zip(fids, list(result.getNewFactorsIndices())[1:]):
+            self._factors[fid].isam_index = int(idx)
 
     # --- optimizing ---------------------------------------------------------------------------
 

@@ -139,7 +139,7 @@ def test_geometric_mode_builds_the_graph_from_the_odometry():
     assert len(pts) > 0 and np.isfinite(pts).all()
     summary = recon.summary()
     assert summary["mode"] == "geometric" and set(summary["noise_scale"]) == {"geometric"}
-    assert summary["odometry"] == odo.counts
+    assert summary["odometry"]["counts"] == odo.counts
 
 
 def test_a_pause_through_the_loop_is_counted_as_predicted():

@@ -171,11 +171,11 @@ def test_an_error_on_the_encoder_thread_ends_the_run_with_it_and_keeps_the_outpu
         runner = build_runner(cfg, rec.camera, tmp_path / "fail", live=False, predictor=predictor)
         encode, calls = runner.recon.encode, []
 
-        def failing(vox, window):
+        def failing(vox, window, imu=None):
             calls.append(1)
             if len(calls) == 5:
                 raise RuntimeError("encoder broke on window 5")
-            return encode(vox, window)
+            return encode(vox, window, imu)
 
         runner.recon.encode = failing
         with pytest.raises(RuntimeError, match="window 5"):

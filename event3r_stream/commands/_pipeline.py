@@ -20,7 +20,7 @@ from ..io import Recording
 from ..io.sources import replay
 from ..io.transport import add_zenoh_arguments, open_session, run_publisher, session_config
 from ..assembly import build_runner, load_model, warm_up
-from ..runner import Runner
+from ..runner import ImuInput, Runner
 
 
 WARMING_UP = "loading the model and warming up the pipeline"  # printed once a publishing session is open
@@ -75,9 +75,11 @@ def execute(
     session=None,
     origin_us: int | None = None,
     t_end_us: int | None = None,
+    imu: ImuInput | None = None,
 ) -> dict[str, Any]:
     """Run the pipeline over ``chunks`` with a progress bar and zenoh (unless ``--no-zenoh``);
-    prints and returns the summary. ``session``: an open zenoh session to publish on."""
+    prints and returns the summary. ``session``: an open zenoh session to publish on; ``imu``:
+    the source's IMU."""
     with ExitStack() as stack:
         publisher = None
         if args.zenoh:
@@ -95,7 +97,7 @@ def execute(
 
         runner = build_runner(cfg, camera, args.out, live=live, rectify_map=rectify_map,
                               publisher=publisher, predictor=predictor, progress=progress, origin_us=origin_us,
-                              viewer_path=args.viewer)
+                              viewer_path=args.viewer, imu=imu)
         try:
             summary = runner.run(chunks, t_end_us)
         finally:
@@ -129,7 +131,13 @@ def run_recording(args: argparse.Namespace, cfg: dict[str, Any], rec: Recording,
             raise
         return execute(args, cfg, camera, replay(rec, t0, t1, speed=speed), live=False,
                        total_s=max(t1 - max(t0, t_first), 0) * 1e-6, rectify_map=getattr(rec, "rectify_map", None),
-                       predictor=predictor, session=session, origin_us=t0, t_end_us=t1)
+                       predictor=predictor, session=session, origin_us=t0, t_end_us=t1, imu=recording_imu(rec))
+
+
+def recording_imu(rec: Recording) -> ImuInput | None:
+    """The recording's IMU, if it has samples."""
+    samples = rec.imu()
+    return None if samples is None or not len(samples) else ImuInput.from_samples(samples, rec.imu_calibration)
 
 
 def ended_state(exc: BaseException) -> str:

@@ -19,6 +19,8 @@ import numpy as np
 from ..camera import Camera, GridFit
 from ..eventframe import EventFrames
 from ..events import Events
+from ..imu import ImuCalibration, ImuSamples
+from ..mapping.inertial import Inertial, InertialConfig
 from ..mapping.odometry import Odometry, OdometryConfig, OdometryResult
 from ..mapping.sim3 import Sim3
 from ..mapping.tracks import FeatureTracker, TrackerConfig
@@ -32,20 +34,24 @@ class GeometricConfig:
     """``[frontend]`` settings of the geometric source (nested ``tracker`` / ``odometry`` tables)."""
 
     frame_kind: str = "count"
+    imu_frame_kind: str = "compensated"  # with an IMU: its gyro turns each window's events to the centre time
     events_per_pixel: float = 1.0  # the frame holds at least this many events per pixel (from 2 windows at most)
     rot_sigma: float = 0.003  # stated noise of a keyframe-to-keyframe rotation (rad)
     trans_sigma: float = 0.02  # ... of its translation, relative to the baseline plus the scene depth / 100
     scale_sigma: float = 0.02  # ... of its log scale (monocular scale drift per keyframe)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    inertial: InertialConfig = field(default_factory=InertialConfig)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "GeometricConfig":
         d = dict(d)
         tracker = TrackerConfig(**d.pop("tracker", {}))
         odo = dict(d.pop("odometry", {}))
+        inertial = InertialConfig.from_dict(d.pop("inertial", {}))
         names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names}, tracker=tracker, odometry=OdometryConfig(**odo))
+        return cls(**{k: v for k, v in d.items() if k in names}, tracker=tracker, odometry=OdometryConfig(**odo),
+                   inertial=inertial)
 
 
 class GeometricSource:
@@ -53,19 +59,25 @@ class GeometricSource:
 
     name = NAME
 
-    def __init__(self, camera: Camera, config: GeometricConfig = GeometricConfig(), rectify_map: np.ndarray | None = None):
+    def __init__(self, camera: Camera, config: GeometricConfig = GeometricConfig(), rectify_map: np.ndarray | None = None,
+                 imu: ImuCalibration | None = None):
+        """``imu``: the calibration of the recording's IMU when it has one (and ``[frontend.inertial]``
+        is enabled); its samples then come through :meth:`add_imu`."""
         self.config = config
-        self.frames = EventFrames(camera, kind=config.frame_kind, rectify_map=rectify_map)
+        inertial = Inertial(imu, config.inertial) if imu is not None and config.inertial.enabled else None
+        kind = config.frame_kind if inertial is None else config.imu_frame_kind
+        self.frames = EventFrames(camera, kind=kind, rectify_map=rectify_map)
         self.K = self.frames.camera.K
         self.tracker = FeatureTracker(config.tracker)
-        self.odometry = Odometry(self.K, config.odometry)
+        self.odometry = Odometry(self.K, config.odometry, inertial=inertial)
         self._min_events = int(config.events_per_pixel * camera.width * camera.height)
         self._previous: Events | None = None  # the encoder thread's last window
 
     # --- per window -----------------------------------------------------------------------
 
-    def frame(self, window: EventWindow) -> np.ndarray:
-        """The window's event frame (uint8, sensor resolution, undistorted)."""
+    def frame(self, window: EventWindow, imu: ImuSamples | None = None) -> np.ndarray:
+        """The window's event frame (uint8, sensor resolution, undistorted); with the window's
+        IMU samples, compensated by the gyro's mean rate (less the odometry's bias estimate)."""
         ev, prev = window.events, self._previous
         self._previous = window.events
         if len(ev) < self._min_events and prev is not None and len(prev):
@@ -78,7 +90,15 @@ class GeometricSource:
                         ev.p[a:a + self._min_events], ev.width, ev.height)
         if len(ev):
             t0, dt = min(t0, int(ev.t[0])), max(window.t_end_us, int(ev.t[-1]) + 1) - min(t0, int(ev.t[0]))
-        return self.frames(ev, t0, dt)
+        return self.frames(ev, t0, dt, self._angular_velocity(imu))
+
+    def _angular_velocity(self, imu: ImuSamples | None) -> np.ndarray | None:
+        """The camera's mean angular velocity over the samples (None without samples or IMU)."""
+        inertial = self.odometry.inertial
+        if imu is None or not len(imu) or inertial is None:
+            return None
+        w = imu.gyro.mean(axis=0) - self.odometry.gyro_bias
+        return inertial.calibration.T_cam_imu[:3, :3] @ w
 
     def observe(self, t_s: float, frame: np.ndarray) -> OdometryResult:
         """Track the frame and run the odometry: the window's pose in the odometry's world.
@@ -93,16 +113,21 @@ class GeometricSource:
             self.tracker.drop(result.outliers)
         return result
 
+    def add_imu(self, samples: ImuSamples) -> None:
+        """IMU samples up to the end of the next window to observe (ignored without an IMU)."""
+        self.odometry.add_imu(samples)
+
     # --- measurements ---------------------------------------------------------------------
 
     def factor(self, a: int, b: int) -> tuple[Sim3, np.ndarray]:
-        """``S_ab`` between odometry keyframes (rigid: both in the odometry's units) and its
-        stated sigmas (gtsam order: rotation, translation, log scale)."""
-        T = self.odometry.relative(a, b)
+        """``S_ab`` between odometry keyframes (each in the unit it was made in: the same unless the
+        world was made metric between them) and its stated sigmas (gtsam order: rotation,
+        translation, log scale)."""
+        S = self.odometry.relative_sim(a, b)
         c = self.config
         depth = self.median_depth(a)
-        sig_t = c.trans_sigma * (float(np.linalg.norm(T[:3, 3])) + 0.01 * (depth if np.isfinite(depth) else 1.0))
-        return Sim3(T[:3, :3], T[:3, 3], 1.0), np.array([c.rot_sigma] * 3 + [max(sig_t, 1e-4)] * 3 + [c.scale_sigma])
+        sig_t = c.trans_sigma * (float(np.linalg.norm(S.t)) + 0.01 * (depth if np.isfinite(depth) else 1.0))
+        return S, np.array([c.rot_sigma] * 3 + [max(sig_t, 1e-4)] * 3 + [c.scale_sigma])
 
     def landmarks(self, k: int, grid: GridFit) -> tuple[np.ndarray, np.ndarray]:
         """Keyframe ``k``'s landmarks on a depth grid: pixels ``(N, 2)`` (grid coordinates) and depth."""

@@ -1,0 +1,359 @@
+"""Inertial measurements between keyframes: gtsam preintegration, the visual-inertial
+initialisation, and the IMU terms of the keyframe bundle adjustment.
+
+* **Preintegration** (:class:`Inertial`): gtsam's combined preintegration (velocity and bias
+  states, bias random walk inside the factor) of the samples between two times, each sample held
+  until the next (the first interval starts at the sample before ``t0``). The camera is gtsam's
+  body and the IMU its sensor (``body_P_sensor = T_cam_imu``), so states are camera poses.
+* **Initialisation** (:func:`initialise`, after Qin & Shen, VINS-Mono 2018): the gyroscope bias
+  from the keyframes' visual rotations, then one linear least-squares solve for the keyframes'
+  velocities, gravity and the visual map's metric scale, refined on the sphere ``|g| = 9.81``.
+  The result is the similarity that makes the visual world metric and gravity-aligned.
+* **Bundle terms** (:class:`InertialTerms`): ``CombinedImuFactor`` between consecutive keyframes
+  (a bias random-walk factor and loose velocity priors where the IMU has a gap), priors on the
+  velocity and bias of keyframes held fixed, read back after the solve.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from ..imu import GRAVITY, ImuCalibration, ImuNoise, ImuSamples
+from .sim3 import so3_exp, so3_log
+
+
+@dataclass(frozen=True)
+class InertialConfig:
+    """``[frontend.inertial]``: the IMU's use in the odometry."""
+
+    enabled: bool = True  # use the recording's IMU when it has one
+    noise: ImuNoise = field(default_factory=ImuNoise)
+    noise_inflation: float = 2.0  # sigmas used = the noise model's times this (unmodelled errors)
+    init_keyframes: int = 8  # keyframes of one map before the initialisation is tried
+    init_min_span_s: float = 2.5  # ... spanning at least this long (the accelerometer bias needs it)
+    init_max_keyframes: int = 30  # the initialisation looks at the last this many keyframes
+    max_gravity_error: float = 0.2  # the unconstrained gravity's norm within this share of 9.81
+    max_acc_bias: float = 1.5  # an accelerometer bias found larger (m/s^2): too little excitation yet
+    max_gap_s: float = 0.05  # a longer stretch without samples breaks preintegration
+    bias_acc_sigma: float = 0.5  # prior sigma of the accelerometer bias at initialisation (m/s^2)
+    bias_gyro_sigma: float = 0.05  # ... of the gyroscope bias (rad/s)
+    fixed_velocity_sigma: float = 0.05  # velocity prior of a keyframe held fixed (m/s)
+    fixed_bias_sigma: float = 0.02  # bias prior of a keyframe held fixed (m/s^2 and rad/s)
+    loose_velocity_sigma: float = 10.0  # a velocity no IMU factor reaches (m/s)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "InertialConfig":
+        d = dict(d)
+        noise = ImuNoise(**d.pop("noise", {}))
+        return cls(**d, noise=noise)
+
+
+def bias_vector(b: gtsam.imuBias.ConstantBias) -> np.ndarray:
+    """``[acc (3), gyro (3)]``."""
+    return np.concatenate([b.accelerometer(), b.gyroscope()])
+
+
+def make_bias(v: np.ndarray) -> gtsam.imuBias.ConstantBias:
+    v = np.asarray(v, dtype=np.float64)
+    return gtsam.imuBias.ConstantBias(v[:3], v[3:])
+
+
+class Inertial:
+    """A buffer of IMU samples (the events' time base) and their preintegration between times."""
+
+    def __init__(self, calibration: ImuCalibration = ImuCalibration(), config: InertialConfig = InertialConfig(),
+                 keep_s: float = 60.0):
+        self.calibration = calibration
+        self.config = config
+        self.keep_us = int(keep_s * 1e6)
+        self._parts: list[ImuSamples] = []
+        self._samples = ImuSamples.empty()
+        n = config.noise
+        k = config.noise_inflation
+        p = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY)
+        p.setAccelerometerCovariance(np.eye(3) * (k * n.accelerometer_noise_density) ** 2)
+        p.setGyroscopeCovariance(np.eye(3) * (k * n.gyroscope_noise_density) ** 2)
+        p.setIntegrationCovariance(np.eye(3) * 1e-8)
+        p.setBiasAccCovariance(np.eye(3) * (k * n.accelerometer_random_walk) ** 2)
+        p.setBiasOmegaCovariance(np.eye(3) * (k * n.gyroscope_random_walk) ** 2)
+        p.setBodyPSensor(gtsam.Pose3(calibration.T_cam_imu))
+        self.params = p
+
+    # --- samples ---------------------------------------------------------------------------
+
+    def add(self, samples: ImuSamples) -> None:
+        """Append samples (camera time is ``t + time_offset_us``); older ones beyond ``keep_s`` go."""
+        if len(samples):
+            self._parts.append(samples.shifted(self.calibration.time_offset_us))
+
+    @property
+    def samples(self) -> ImuSamples:
+        if self._parts:
+            self._samples = ImuSamples.concat([self._samples, *self._parts])
+            self._parts = []
+            if len(self._samples) and self._samples.t[-1] - self._samples.t[0] > self.keep_us:
+                self._samples = self._samples.window(int(self._samples.t[-1]) - self.keep_us, int(self._samples.t[-1]) + 1)
+        return self._samples
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def covers(self, t0_s: float, t1_s: float) -> bool:
+        """True when samples reach from ``t0_s`` to ``t1_s`` with no gap over ``max_gap_s``."""
+        s = self.samples
+        t0, t1 = int(round(t0_s * 1e6)), int(round(t1_s * 1e6))
+        if not len(s) or s.t[0] > t0 + self.config.max_gap_s * 1e6 or s.t[-1] < t1 - self.config.max_gap_s * 1e6:
+            return False
+        i0 = max(int(np.searchsorted(s.t, t0, side="right")) - 1, 0)
+        i1 = int(np.searchsorted(s.t, t1, side="left"))
+        t = np.clip(s.t[i0:i1 + 1], t0, t1)
+        return bool(len(t) and np.diff(np.concatenate([[t0], t, [t1]])).max() <= self.config.max_gap_s * 1e6)
+
+    # --- preintegration --------------------------------------------------------------------
+
+    def preintegrate(self, t0_s: float, t1_s: float, bias: np.ndarray | None = None
+                     ) -> gtsam.PreintegratedCombinedMeasurements:
+        """The samples between ``t0_s`` and ``t1_s`` preintegrated about ``bias`` ([acc, gyro])."""
+        pim = gtsam.PreintegratedCombinedMeasurements(self.params, make_bias(np.zeros(6) if bias is None else bias))
+        for acc, gyro, dt in self.held(t0_s, t1_s):
+            pim.integrateMeasurement(acc, gyro, dt)
+        return pim
+
+    def rotation(self, t0_s: float, t1_s: float, gyro_bias: np.ndarray | None = None) -> np.ndarray:
+        """``R_01`` of the camera from the gyroscope alone (camera at ``t1`` in the frame at ``t0``)."""
+        bg = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias)
+        R = np.eye(3)
+        for _, gyro, dt in self.held(t0_s, t1_s):
+            R = R @ so3_exp((gyro - bg) * dt)
+        R_ci = self.calibration.T_cam_imu[:3, :3]
+        return R_ci @ R @ R_ci.T
+
+    def held(self, t0_s: float, t1_s: float) -> list[tuple[np.ndarray, np.ndarray, float]]:
+        """``(acc, gyro, dt)`` of each sample held over its share of ``[t0, t1]``."""
+        s = self.samples
+        t0, t1 = int(round(t0_s * 1e6)), int(round(t1_s * 1e6))
+        if t1 <= t0 or not len(s):
+            return []
+        i0 = max(int(np.searchsorted(s.t, t0, side="right")) - 1, 0)
+        i1 = int(np.searchsorted(s.t, t1, side="left"))
+        idx = np.arange(i0, max(i1, i0 + 1))
+        start = np.maximum(s.t[idx], t0)
+        end = np.minimum(np.append(s.t[idx[1:]], t1), t1)
+        dt = (end - start) * 1e-6
+        keep = dt > 0
+        return list(zip(s.acc[idx][keep], s.gyro[idx][keep], dt[keep]))
+
+
+# --- initialisation -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Initialisation:
+    """The visual-inertial initialisation's result: the world similarity ``x -> scale * R x``
+    that makes the visual world metric and gravity-aligned, and the keyframes' states in it."""
+
+    R: np.ndarray  # (3,3): visual world -> gravity-aligned world (z up)
+    scale: float  # metres per visual unit
+    velocities: dict[int, np.ndarray]  # keyframe -> velocity in the aligned world (m/s)
+    bias: np.ndarray  # [acc, gyro]
+    gravity_error: float  # | |g| estimated freely / 9.81 - 1 |
+
+
+def gyro_bias(inertial: Inertial, times: list[float], R_wc: list[np.ndarray], iterations: int = 4) -> np.ndarray:
+    """The gyroscope bias that best explains the keyframes' visual rotations (Gauss-Newton on
+    the gyro-only integration, numeric Jacobian: 3 unknowns)."""
+    bg = np.zeros(3)
+    pairs = list(zip(times[:-1], times[1:], R_wc[:-1], R_wc[1:]))
+
+    def residual(b: np.ndarray) -> np.ndarray:
+        return np.concatenate([so3_log(inertial.rotation(t0, t1, b).T @ (Ri.T @ Rj)) for t0, t1, Ri, Rj in pairs])
+
+    for _ in range(iterations):
+        r = residual(bg)
+        J = np.stack([(residual(bg + d) - r) / 1e-4 for d in np.eye(3) * 1e-4], axis=1)
+        step = np.linalg.lstsq(J, -r, rcond=None)[0]
+        bg = bg + step
+        if np.linalg.norm(step) < 1e-6:
+            break
+    return bg
+
+
+def _tangent_basis(g: np.ndarray) -> np.ndarray:
+    a = g / np.linalg.norm(g)
+    tmp = np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 0, 1.0])
+    b1 = np.cross(a, tmp)
+    b1 /= np.linalg.norm(b1)
+    return np.stack([b1, np.cross(a, b1)], axis=1)
+
+
+def _solve(pims: list, centres: list[np.ndarray], R_wc: list[np.ndarray], g_fixed: np.ndarray | None,
+           basis: np.ndarray | None, acc_jacobians: list[tuple[np.ndarray, np.ndarray]] | None = None) -> np.ndarray:
+    """Linear least squares for ``[v_0..v_n, g or dg (3 or 2), s]`` and, with ``acc_jacobians``
+    (the preintegrated position and velocity's derivatives in the accelerometer bias), a
+    correction of that bias (3) last (see :func:`initialise`)."""
+    n = len(centres)
+    ng = 3 if g_fixed is None else 2
+    nb = 0 if acc_jacobians is None else 3
+    rows, rhs = [], []
+    for i, pim in enumerate(pims):
+        dt = pim.deltaTij()
+        R = R_wc[i]
+        A = np.zeros((6, 3 * n + ng + 1 + nb))
+        s_col = 3 * n + ng
+        b = np.zeros(6)
+        # s (c_j - c_i) - v_i dt - 1/2 g dt^2 = R_i dp
+        A[:3, 3 * i:3 * i + 3] = -dt * np.eye(3)
+        A[:3, s_col] = centres[i + 1] - centres[i]
+        b[:3] = R @ pim.deltaPij()
+        # v_j - v_i - g dt = R_i dv
+        A[3:, 3 * i:3 * i + 3] = -np.eye(3)
+        A[3:, 3 * (i + 1):3 * (i + 1) + 3] = np.eye(3)
+        b[3:] = R @ pim.deltaVij()
+        G = np.vstack([-0.5 * dt * dt * np.eye(3), -dt * np.eye(3)])
+        if g_fixed is None:
+            A[:, 3 * n:3 * n + 3] = G
+        else:
+            A[:, 3 * n:3 * n + 2] = G @ basis
+            b -= G @ g_fixed
+        if acc_jacobians is not None:
+            Jp, Jv = acc_jacobians[i]
+            A[:3, s_col + 1:] = -R @ Jp
+            A[3:, s_col + 1:] = -R @ Jv
+        rows.append(A)
+        rhs.append(b)
+    A, b = np.vstack(rows), np.concatenate(rhs)
+    scale = np.maximum(np.linalg.norm(A, axis=0), 1e-12)
+    return np.linalg.lstsq(A / scale, b, rcond=None)[0] / scale
+
+
+def gravity_alignment(g: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking the direction of ``g`` to ``(0, 0, -1)``."""
+    a = g / np.linalg.norm(g)
+    down = np.array([0.0, 0.0, -1.0])
+    axis = np.cross(a, down)
+    s, c = np.linalg.norm(axis), float(a @ down)
+    if s < 1e-9:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    return so3_exp(axis / s * np.arctan2(s, c))
+
+
+def initialise(inertial: Inertial, ids: list[int], times: list[float], T_wc: list[np.ndarray]
+               ) -> Initialisation | None:
+    """Gyroscope bias, gravity, metric scale and velocities from keyframes of one visual map.
+
+    ``T_wc``: the keyframes' camera-to-world poses in the visual world (arbitrary scale and
+    orientation). With the camera as body, preintegration gives between keyframes ``i`` and ``j``::
+
+        s c_j = s c_i + v_i dt + g dt^2 / 2 + R_i dp_ij
+        v_j   = v_i + g dt + R_i dv_ij
+
+    linear in the velocities, gravity and scale ``s``. Returns None when the IMU does not cover
+    the keyframes, the scale is not positive, or the free gravity's norm is off by more than
+    ``max_gravity_error`` (too little excitation or a wrong visual map).
+    """
+    c = inertial.config
+    if len(ids) < 3 or not all(inertial.covers(t0, t1) for t0, t1 in zip(times[:-1], times[1:])):
+        return None
+    R_wc = [np.asarray(T)[:3, :3] for T in T_wc]
+    centres = [np.asarray(T)[:3, 3] for T in T_wc]
+    bg = gyro_bias(inertial, times, R_wc)
+    pims = [inertial.preintegrate(t0, t1, np.concatenate([np.zeros(3), bg])) for t0, t1 in zip(times[:-1], times[1:])]
+    n = len(ids)
+    x = _solve(pims, centres, R_wc, None, None)
+    g, s = x[3 * n:3 * n + 3], x[3 * n + 3]
+    gravity_error = abs(float(np.linalg.norm(g)) / GRAVITY - 1.0)
+    if not (s > 0 and np.isfinite(s)) or gravity_error > c.max_gravity_error:
+        return None
+    # on |g| = 9.81, with the accelerometer bias (numeric derivatives of the preintegration):
+    # a bias of 0.05 m/s^2 against a hand-held camera's 0.5 m/s^2 would cost 5% of the scale
+    ba = np.zeros(3)
+    for _ in range(4):
+        bias = np.concatenate([ba, bg])
+        pims = [inertial.preintegrate(t0, t1, bias) for t0, t1 in zip(times[:-1], times[1:])]
+        jac = [_acc_jacobian(inertial, t0, t1, bias, pim) for (t0, t1), pim in zip(zip(times[:-1], times[1:]), pims)]
+        g0 = GRAVITY * g / np.linalg.norm(g)
+        B = _tangent_basis(g0)
+        x = _solve(pims, centres, R_wc, g0, B, jac)
+        g, s, ba = g0 + B @ x[3 * n:3 * n + 2], x[3 * n + 2], ba + x[3 * n + 3:]
+    g = GRAVITY * g / np.linalg.norm(g)
+    if not (s > 0 and np.isfinite(s)) or np.linalg.norm(ba) > c.max_acc_bias:
+        return None
+    R = gravity_alignment(g)
+    velocities = {k: R @ x[3 * i:3 * i + 3] for i, k in enumerate(ids)}
+    return Initialisation(R, float(s), velocities, np.concatenate([ba, bg]), gravity_error)
+
+
+def _acc_jacobian(inertial: Inertial, t0: float, t1: float, bias: np.ndarray,
+                  pim: gtsam.PreintegratedCombinedMeasurements, eps: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """d(delta p)/d(b_a) and d(delta v)/d(b_a) of the preintegration (3x3 each), numerically."""
+    Jp, Jv = np.zeros((3, 3)), np.zeros((3, 3))
+    for k in range(3):
+        b = bias.copy()
+        b[k] += eps
+        q = inertial.preintegrate(t0, t1, b)
+        Jp[:, k] = (q.deltaPij() - pim.deltaPij()) / eps
+        Jv[:, k] = (q.deltaVij() - pim.deltaVij()) / eps
+    return Jp, Jv
+
+
+# --- bundle adjustment terms ----------------------------------------------------------------
+
+
+def V(kf: int) -> int:
+    return gtsam.symbol("v", kf)
+
+
+def B(kf: int) -> int:
+    return gtsam.symbol("b", kf)
+
+
+@dataclass
+class InertialTerms:
+    """The IMU part of one bundle adjustment over keyframes ``ids`` (sorted, consecutive in time):
+    their times, current velocity and bias estimates, and which are held fixed."""
+
+    inertial: Inertial
+    ids: list[int]
+    times: dict[int, float]
+    velocity: dict[int, np.ndarray]
+    bias: dict[int, np.ndarray]
+    fixed: set[int]
+    first_bias_sigma: tuple[float, float] | None = None  # a prior on the first keyframe's bias (initialisation)
+
+    def add_to(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, X) -> None:
+        """Velocity and bias variables, IMU factors between consecutive keyframes, priors."""
+        c = self.inertial.config
+        for k in self.ids:
+            values.insert(V(k), np.asarray(self.velocity[k], dtype=np.float64))
+            values.insert(B(k), make_bias(self.bias[k]))
+            if k in self.fixed:
+                graph.add(gtsam.PriorFactorVector(V(k), np.asarray(self.velocity[k], dtype=np.float64),
+                                                  gtsam.noiseModel.Isotropic.Sigma(3, c.fixed_velocity_sigma)))
+                graph.add(gtsam.PriorFactorConstantBias(B(k), make_bias(self.bias[k]),
+                                                        gtsam.noiseModel.Isotropic.Sigma(6, c.fixed_bias_sigma)))
+        if self.first_bias_sigma is not None:
+            sa, sg = self.first_bias_sigma
+            graph.add(gtsam.PriorFactorConstantBias(B(self.ids[0]), make_bias(self.bias[self.ids[0]]),
+                                                    gtsam.noiseModel.Diagonal.Sigmas(np.array([sa] * 3 + [sg] * 3))))
+        for a, b in zip(self.ids[:-1], self.ids[1:]):
+            t0, t1 = self.times[a], self.times[b]
+            if self.inertial.covers(t0, t1):
+                pim = self.inertial.preintegrate(t0, t1, self.bias[a])
+                graph.add(gtsam.CombinedImuFactor(X(a), V(a), X(b), V(b), B(a), B(b), pim))
+            else:  # a gap in the IMU: the bias walks, the velocity is free
+                n = c.noise
+                dt = max(t1 - t0, 1e-3)
+                sig = np.array([n.accelerometer_random_walk] * 3 + [n.gyroscope_random_walk] * 3) * np.sqrt(dt) * 10
+                graph.add(gtsam.BetweenFactorConstantBias(B(a), B(b), gtsam.imuBias.ConstantBias(),
+                                                          gtsam.noiseModel.Diagonal.Sigmas(sig)))
+                graph.add(gtsam.PriorFactorVector(V(b), np.asarray(self.velocity[b], dtype=np.float64),
+                                                  gtsam.noiseModel.Isotropic.Sigma(3, c.loose_velocity_sigma)))
+
+    def read(self, result: gtsam.Values) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+        """The solved velocities and biases (fixed keyframes keep theirs)."""
+        vel = {k: (self.velocity[k] if k in self.fixed else np.asarray(result.atVector(V(k)))) for k in self.ids}
+        bias = {k: (self.bias[k] if k in self.fixed else bias_vector(result.atConstantBias(B(k)))) for k in self.ids}
+        return vel, bias

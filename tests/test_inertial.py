@@ -1,0 +1,167 @@
+"""IMU preintegration, the visual-inertial initialisation and the IMU bundle terms (real gtsam)."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from event3r_stream.imu import ImuNoise, ImuSamples
+from event3r_stream.mapping.inertial import Inertial, InertialConfig, gravity_alignment, initialise
+from event3r_stream.mapping.odometry import HELD, Odometry
+from event3r_stream.mapping.sim3 import so3_log
+
+import frontend_scenes as fs
+import inertial_motion as motion
+
+K = np.array([[200.0, 0, 160], [0, 200, 120], [0, 0, 1]])
+BIAS = np.array([0.05, -0.03, 0.08, 0.01, -0.02, 0.015])
+
+
+def _inertial(samples: ImuSamples, **config) -> Inertial:
+    inertial = Inertial(config=InertialConfig(**config))
+    inertial.add(samples)
+    return inertial
+
+
+def test_preintegration_predicts_the_analytic_motion():
+    inertial = _inertial(motion.imu(3.0))
+    for t0, t1 in ((0.2, 0.5), (1.0, 2.0)):
+        pim = inertial.preintegrate(t0, t1)
+        state = gtsam.NavState(gtsam.Pose3(motion.pose(t0)), motion.velocity(t0))
+        got = pim.predict(state, gtsam.imuBias.ConstantBias())
+        want = motion.pose(t1)
+        assert np.linalg.norm(got.position() - want[:3, 3]) < 2e-3 * (t1 - t0) ** 2 * 10
+        assert np.degrees(np.linalg.norm(so3_log(got.attitude().matrix().T @ want[:3, :3]))) < 0.05
+        assert np.linalg.norm(got.velocity() - motion.velocity(t1)) < 1e-2
+
+
+def test_gyro_rotation_matches_the_orientation_change():
+    inertial = _inertial(motion.imu(2.0))
+    R = inertial.rotation(0.3, 1.3)
+    want = motion.pose(0.3)[:3, :3].T @ motion.pose(1.3)[:3, :3]
+    assert np.degrees(np.linalg.norm(so3_log(R.T @ want))) < 0.05
+
+
+def _visual_world(times, scale: float, R_vw: np.ndarray) -> list[np.ndarray]:
+    """The keyframes as a monocular map would hold them: rotated and scaled arbitrarily."""
+    out = []
+    for t in times:
+        T = motion.pose(t)
+        V = np.eye(4)
+        V[:3, :3] = R_vw @ T[:3, :3]
+        V[:3, 3] = scale * (R_vw @ T[:3, 3])
+        out.append(V)
+    return out
+
+
+def test_initialisation_recovers_scale_gravity_velocity_and_gyro_bias():
+    bias = np.array([0.05, -0.03, 0.08, 0.01, -0.02, 0.015])
+    inertial = _inertial(motion.imu(4.0, bias=bias))
+    times = list(np.arange(0.5, 3.5, 0.3))
+    R_vw = gtsam.Rot3.RzRyRx(0.3, -0.4, 1.1).matrix()  # the visual world's arbitrary orientation
+    init = initialise(inertial, list(range(len(times))), times, _visual_world(times, 0.4, R_vw))
+    assert init is not None
+    assert init.scale * 0.4 == pytest.approx(1.0, rel=0.03)  # metres per visual unit
+    np.testing.assert_allclose(init.bias[3:], bias[3:], atol=2e-3)
+    # the aligned world is the true one up to a rotation about z
+    R = init.R @ R_vw
+    assert np.degrees(np.arccos(np.clip(R[2, 2], -1, 1))) < 2.0
+    v = init.velocities[3]
+    np.testing.assert_allclose(np.linalg.norm(v), np.linalg.norm(motion.velocity(times[3])), rtol=0.05)
+
+
+def test_initialisation_refuses_a_wrong_map():
+    inertial = _inertial(motion.imu(4.0))
+    times = list(np.arange(0.5, 3.5, 0.3))
+    rng = np.random.default_rng(0)
+    poses = _visual_world(times, 1.0, np.eye(3))
+    for T in poses:  # positions scrambled: no scale and gravity explain them
+        T[:3, 3] = rng.normal(size=3)
+    assert initialise(inertial, list(range(len(times))), times, poses) is None
+
+
+def test_gravity_alignment_takes_gravity_down():
+    for g in (np.array([0.0, 0, -9.81]), np.array([0.0, 0, 9.81]), np.array([3.0, -2, 1])):
+        np.testing.assert_allclose(gravity_alignment(g) @ (g / np.linalg.norm(g)), [0, 0, -1], atol=1e-9)
+
+
+def test_a_gap_in_the_samples_is_not_covered():
+    s = motion.imu(2.0)
+    keep = (s.t < 500_000) | (s.t > 1_000_000)
+    inertial = _inertial(ImuSamples(s.t[keep], s.acc[keep], s.gyro[keep]))
+    assert inertial.covers(0.1, 0.45)
+    assert not inertial.covers(0.4, 1.2)
+    assert inertial.covers(1.05, 1.9)
+
+
+def _odometry_run(samples: ImuSamples | None, duration: float = 7.0, blank: tuple[float, float] = (0.0, 0.0)):
+    """The odometry over tracks of the wall seen from the circle (20 windows a second), fed the
+    IMU window by window; windows inside ``blank`` have no tracks. Returns it, times, estimate, truth."""
+    rng = np.random.default_rng(1)
+    X = motion.wall()
+    odo = Odometry(K, inertial=None if samples is None else Inertial())
+    times = np.arange(0.05, duration, 0.05)
+    est, truth, fed = [], [], 0
+    for t in times:
+        if samples is not None:
+            odo.add_imu(samples.window(fed, int(t * 1e6) + 25_000))
+            fed = int(t * 1e6) + 25_000
+        T = motion.pose(t)
+        ids, uv = fs.tracks(T, X, K, 320, 240, rng, 0.3)
+        if blank[0] <= t < blank[1]:
+            ids, uv = ids[:0], uv[:0]
+        est.append(odo.step(t, ids, uv).T_wc)
+        truth.append(T)
+    return odo, times, np.stack(est), np.stack(truth)
+
+
+def _after_initialisation(odo, times, est, truth):
+    i = int(np.searchsorted(times, odo.vi["t_s"])) + 1
+    return times[i:], est[i:], truth[i:]
+
+
+def test_visual_inertial_odometry_is_metric_and_gravity_aligned():
+    noise = ImuNoise()
+    odo, times, est, truth = _odometry_run(motion.imu(7.2, bias=BIAS, noise=noise))
+    assert odo.vi is not None and odo.counts["lost"] == 0
+    t, e, g = _after_initialisation(odo, times, est, truth)
+    m = fs.ate(g, e, t)
+    assert m["scale"] == pytest.approx(1.0, abs=0.02)  # metric: the alignment needs no scale
+    assert m["ate_rmse"] < 0.01 * m["path_length"]
+    up = np.array([(a[:3, :3] @ b[:3, :3].T)[2] for a, b in zip(e, g)])  # yaw is free, tilt is not
+    assert np.degrees(np.arccos(np.clip(up[:, 2], -1, 1))).max() < 1.0
+    bias = odo.keyframes[max(odo.keyframes)].bias
+    np.testing.assert_allclose(bias[3:], BIAS[3:], atol=2e-3)
+    np.testing.assert_allclose(bias[:3], BIAS[:3], atol=0.05)
+    summary = odo.summary()["inertial"]
+    assert summary["initialised"] and len(summary["bias_acc"]) == 3
+
+
+def test_noise_ten_times_the_configured_one_does_not_break_tracking():
+    odo, times, est, truth = _odometry_run(motion.imu(7.2, bias=BIAS, noise=ImuNoise().scaled(10.0)))
+    assert odo.counts["lost"] == 0
+    t, e, g = (times, est, truth) if odo.vi is None else _after_initialisation(odo, times, est, truth)
+    m = fs.ate(g, e, t)
+    assert m["ate_rmse"] < 0.02 * m["path_length"]
+
+
+def test_an_imu_gap_of_half_a_second_is_carried_by_vision():
+    s = motion.imu(7.2, bias=BIAS, noise=ImuNoise())
+    keep = (s.t < 4_000_000) | (s.t >= 4_500_000)
+    odo, times, est, truth = _odometry_run(s[keep])
+    assert odo.vi is not None and odo.counts["lost"] == 0
+    t, e, g = _after_initialisation(odo, times, est, truth)
+    m = fs.ate(g, e, t)
+    assert m["ate_rmse"] < 0.01 * m["path_length"]
+
+
+def test_the_imu_carries_the_pose_through_windows_without_events():
+    s = motion.imu(7.2, bias=BIAS, noise=ImuNoise())
+    odo, times, est, truth = _odometry_run(s, blank=(5.0, 5.3))
+    assert odo.counts[HELD] == 6 and odo.counts["lost"] == 0
+    t, e, g = _after_initialisation(odo, times, est, truth)
+    around = (t >= 4.5) & (t < 5.8)
+    m = fs.ate(g[around], e[around], t[around])
+    # the camera moves 0.3 m meanwhile: held still, those windows would be ~0.1 m off
+    assert m["ate_rmse"] < 0.02
