@@ -77,13 +77,12 @@ def dv_calibration(path: str | Path, camera_name: str, sensor_size: tuple[int, i
         cals = dv.camera.CalibrationSet.LoadFromFile(str(path))
     except (RuntimeError, OSError, ValueError) as exc:
         raise InputError(path, f"not a DV calibration file ({first_line(exc)})") from None
-    names = list(cals.getCameraList())
-    chosen = next((n for n in names if camera_name.endswith(n) or n.endswith(camera_name)), None)
-    if chosen is None and len(names) == 1:
-        chosen = names[0]
-    if chosen is None:
-        raise InputError(path, f"no calibration of {camera_name} (it has {', '.join(names) or 'none'})")
-    cal = cals.getCameraCalibration(chosen)
+    found = {str(c.name): c for c in cals.getCameraCalibrations().values()}
+    cal = next((c for n, c in found.items() if camera_name.endswith(n) or n.endswith(camera_name)), None)
+    if cal is None and len(found) == 1:
+        cal = next(iter(found.values()))
+    if cal is None:
+        raise InputError(path, f"no calibration of {camera_name} (it has {', '.join(found) or 'none'})")
     w, h = (int(v) for v in cal.resolution)
     if (w, h) != tuple(sensor_size):
         raise InputError(path, f"calibration is for {w}x{h}, events come from {sensor_size[0]}x{sensor_size[1]}")

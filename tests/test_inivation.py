@@ -24,7 +24,7 @@ from event3r_stream.cli import main  # noqa: E402
 from event3r_stream.errors import InputError  # noqa: E402
 from event3r_stream.events import Events  # noqa: E402
 from event3r_stream.io import open_recording, outputs  # noqa: E402
-from event3r_stream.io.inivation import open_camera, open_dv_stream, parse_stream_url  # noqa: E402
+from event3r_stream.io.inivation import dv_calibration, open_camera, open_dv_stream, parse_stream_url  # noqa: E402
 from event3r_stream.io.project_h5 import write_project_h5  # noqa: E402
 from event3r_stream.camera import Camera  # noqa: E402
 
@@ -65,6 +65,29 @@ def test_dv_stream_addresses_and_a_missing_server_are_one_line_errors():
             parse_stream_url(bad)
     with pytest.raises(InputError, match="cannot connect to the DV stream"):
         open_dv_stream(f"tcp://127.0.0.1:{free_port()}")
+
+
+def test_dv_calibration_file_gives_the_camera(tmp_path):
+    """A calibration written by dv-processing (as DV's calibration module saves it) read back."""
+    cals = dv.camera.CalibrationSet()
+    for name, fx in (("DVXplorer_DXA00093", 250.0), ("DAVIS346_00000499", 300.0)):
+        cals.addCameraCalibration(dv.camera.calibrations.CameraCalibration(
+            name, "left", True, (320, 240), (161.5, 119.0), (fx, fx + 1), [-0.1, 0.02, 0.001, 0.0005, 0.0],
+            dv.camera.DistortionModel.RADIAL_TANGENTIAL, dv.kinematics.Transformationf(0, np.eye(4, dtype=np.float32)),
+            None))
+    path = tmp_path / "calibration.json"
+    cals.writeToFile(str(path))
+    cam = dv_calibration(path, "DVXplorer_DXA00093", (320, 240))
+    np.testing.assert_allclose(cam.K, [[250, 0, 161.5], [0, 251, 119], [0, 0, 1]])
+    np.testing.assert_allclose(cam.dist, [-0.1, 0.02, 0.001, 0.0005, 0.0], rtol=1e-6)
+    assert cam.model == "radtan" and (cam.width, cam.height) == (320, 240)
+    with pytest.raises(InputError, match="calibration is for 320x240, events come from 640x480"):
+        dv_calibration(path, "DVXplorer_DXA00093", (640, 480))
+    with pytest.raises(InputError, match="no calibration of DVS128_1 .it has DVXplorer_DXA00093, DAVIS346_00000499"):
+        dv_calibration(path, "DVS128_1", (320, 240))
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(InputError, match="not a DV calibration file"):
+        dv_calibration(tmp_path / "bad.json", "x", (320, 240))
 
 
 def test_dv_processing_reads_the_real_aedat4_as_the_project_reader_does(real_data):
