@@ -32,6 +32,7 @@ import numpy as np
 from event3r_stream.camera import Camera
 from event3r_stream.errors import InputError
 from event3r_stream.events import Events
+from event3r_stream.imu import ImuSamples
 from event3r_stream.io import open_recording, wire
 from event3r_stream.io.outputs import KeyframeArrays, read_keyframes, read_map, read_trajectory, write_keyframes
 from event3r_stream.io.project_h5 import write_project_h5
@@ -229,6 +230,8 @@ def _tumvie(d: Path) -> None:
     _h5_columns(d / "desk-events_left.h5", _events(300, 1280, 720))
     (d / "mocap_data.txt").write_text("# t_us tx ty tz qx qy qz qw\n1000000 0.1 0.2 0.3 0 0 0 1\n"
                                       "1100000 0.2 0.2 0.3 0 0 0.7071068 0.7071068\n")
+    (d / "imu_data.txt").write_text("".join(f"{1_000_000 + 1000 * i} 0.01 0.02 0.03 0.1 0.2 9.8 25.0\n"
+                                            for i in range(20)))
     intr = [{"camera_type": "kb4", "intrinsics": {"fx": 1000.0, "fy": 1000.0, "cx": 640.0, "cy": 360.0,
                                                   "k1": 0.01, "k2": 0.0, "k3": 0.0, "k4": 0.0}}] * 4
     (d / "camera-calibration.json").write_text(json.dumps(
@@ -248,6 +251,7 @@ def _ecd(d: Path, zipped: bool = False) -> None:
         (d / "events.txt").write_text(text)
     (d / "calib.txt").write_text("199.09 198.83 132.19 110.71 -0.368 0.151 -0.0003 -0.0008 0.0\n")
     (d / "groundtruth.txt").write_text("1.0 0.1 0.2 0.3 0 0 0 1\n1.1 0.1 0.2 0.3 0 0 0 1\n")
+    (d / "imu.txt").write_text("".join(f"{1 + i / 1000:.6f} 0.1 0.2 9.8 0.01 0.02 0.03\n" for i in range(20)))
 
 
 def _faery_file(name: str, version: str | None) -> Callable[[Path], None]:
@@ -280,8 +284,10 @@ def _bag(name: str, ros: int, storage: str = "sqlite3") -> Callable[[Path], None
         from event3r_stream.io.rosbag import write_bag
 
         ev = _events(300, 240, 180)
+        imu = ImuSamples(np.arange(1_000_000, 1_200_000, 10_000, dtype=np.int64), np.tile([0.1, 0.2, 9.8], (20, 1)),
+                         np.full((20, 3), 0.01))
         write_bag(d / name, [ev[:150], ev[150:]], ros, camera=Camera.default_for(240, 180), poses=_poses(),
-                  storage=storage, message_us=20_000)
+                  imu=imu, storage=storage, message_us=20_000)
     return build
 
 
@@ -301,8 +307,8 @@ SEEDS: tuple[Seed, ...] = (
     Seed("mvsec", "mvsec", "seq_data.hdf5", ("seq_data.hdf5", "seq_gt.hdf5"), _mvsec),
     Seed("dsec", "dsec", "events.h5", ("events.h5", "rectify_map.h5", "cam_to_cam.yaml"), _dsec),
     Seed("tum-vie", "tum-vie", "desk-events_left.h5",
-         ("desk-events_left.h5", "mocap_data.txt", "camera-calibration.json"), _tumvie),
-    Seed("ecd", "ecd", ".", ("events.txt", "calib.txt", "groundtruth.txt"), _ecd),
+         ("desk-events_left.h5", "mocap_data.txt", "camera-calibration.json", "imu_data.txt"), _tumvie),
+    Seed("ecd", "ecd", ".", ("events.txt", "calib.txt", "groundtruth.txt", "imu.txt"), _ecd),
     Seed("ecd-zip", "ecd", ".", ("events.zip",), lambda d: _ecd(d, zipped=True)),
     Seed("evt3", "prophesee-raw", "a.raw", ("a.raw",), _faery_file("a.raw", "evt3")),
     Seed("evt2", "prophesee-raw", "b.raw", ("b.raw",), _faery_file("b.raw", "evt2")),
@@ -367,8 +373,12 @@ def wire_seeds() -> dict[str, bytes]:
         wire.MapSnapshot(7, 3, ids, pts, np.ones(5, np.float32)),
         wire.Trajectory(np.column_stack([np.arange(3.0), np.zeros((3, 6)), np.ones(3)])),
         wire.Status(seq=5, events=100, windows=3, extra={"note": "fuzz", "lost": 0}),
+        wire.ImuPacket(6, ImuSamples(np.arange(1000, 1010, dtype=np.int64) * 1000, np.tile([0.1, 0.2, 9.8], (10, 1)),
+                                     np.full((10, 3), 0.01)), T),
     ]
-    return {type(m).__name__: wire.encode(m) for m in messages}
+    out = {type(m).__name__: wire.encode(m) for m in messages}
+    assert {wire.read_header(d) for d in out.values()} == set(wire.MessageType), "a message type has no seed"
+    return out
 
 
 def check_wire(data: bytes) -> None:
@@ -377,6 +387,8 @@ def check_wire(data: bytes) -> None:
         assert isinstance(msg.events, Events)
     elif isinstance(msg, (wire.Pose, wire.Keyframe)):
         assert math.isfinite(msg.t_s) and np.all(np.isfinite(msg.T_wc))
+    elif isinstance(msg, wire.ImuPacket):
+        assert isinstance(msg.samples, ImuSamples) and np.all(np.isfinite(msg.T_cam_imu))
 
 
 def ply_seed() -> bytes:
