@@ -119,3 +119,28 @@ def test_publish_events_sends_the_imu_before_each_event_packet(tmp_path, hub, en
     assert "published 250 IMU samples" in capsys.readouterr().out
     ev_sub.close()
     imu_sub.close()
+
+
+def test_live_feeds_the_imu_packets_to_the_reconstruction(tmp_path, hub, client, monkeypatch):  # noqa: F811
+    import argparse
+
+    from event3r_stream.commands import live
+
+    args = argparse.Namespace(run="imu_live", imu_key=None, imu_time_offset_us=0, imu_extrinsic=None)
+    monkeypatch.setattr(live, "IMU_GRACE_S", 0.2)
+    quiet = ImuSubscriber(hub, "imu_live")
+    assert live._imu_input(quiet, args) is None  # no IMU packet: the run goes on without IMU
+    sub = ImuSubscriber(hub, "imu_live")
+    pub = ImuPublisher(client, "imu_live", T_cam_imu=_T())
+    assert wait_until(lambda: bool(pub._pub.matching_status.matching))
+    pub.publish(_samples(100))
+    feed = live._imu_input(sub, args)
+    np.testing.assert_array_equal(feed.calibration.T_cam_imu, _T())
+    assert wait_until(lambda: sub.stats()["samples"] == 100)
+    np.testing.assert_array_equal(feed.until(50_000).t, _samples(100).t[:50])
+    (tmp_path / "T.txt").write_text(" ".join(map(str, np.eye(4).ravel())))
+    args.imu_extrinsic = tmp_path / "T.txt"
+    np.testing.assert_array_equal(live._imu_input(sub, args).calibration.T_cam_imu, np.eye(4))  # the flag wins
+    pub.close()
+    sub.close()
+    quiet.close()
