@@ -136,7 +136,8 @@ def _rotate_project(gx, gy, tb, t_ref, rate, kx, ky, kz, fx, fy, cx, cy, rnd, wi
     one, zero, pad = np.float32(1.0), np.float32(0.0), np.float32(2.0)
     c3, c5, c7 = np.float32(1 / 6), np.float32(1 / 120), np.float32(1 / 5040)
     c2, c4, c6, c8 = np.float32(1 / 2), np.float32(1 / 24), np.float32(1 / 720), np.float32(1 / 40320)
-    lo, hu, hv = np.float32(-2.0), np.float32(width + 1), np.float32(height + 1)  # clamp to the frame
+    # clamp into the frame: a splat's far corner stays inside the (height + 5) x (width + 4) buffer
+    lo, hu, hv = np.float32(-2.0), np.float32(width + 0.99), np.float32(height + 0.99)
     stride = np.int32(width + 4)
     for k in range(tb.shape[0]):
         px, py = gx[k], gy[k]

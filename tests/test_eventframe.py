@@ -129,3 +129,19 @@ def test_compensation_with_the_true_rotation_sharpens(camera, splat):
     assert contrast[0] > 4 * contrast[1] and contrast[1] > contrast[2]
     bright = [np.count_nonzero(fr(ev, t0, dt, a) > 128) for a in (w, None)]
     assert bright[0] < 0.3 * bright[1]
+
+
+@pytest.mark.parametrize("splat", ["bilinear", "nearest"])
+def test_warps_past_the_frame_edge_stay_inside_the_buffer(monkeypatch, splat):
+    """Events turned far past the bottom-right corner are clamped onto the frame's border, and
+    every write stays inside the accumulator (run as plain Python, where numpy checks bounds)."""
+    import event3r_stream.eventframe as ef
+
+    monkeypatch.setattr(ef, "_compensated", ef._compensated.py_func)
+    monkeypatch.setattr(ef, "_rotate_project", ef._rotate_project.py_func)
+    frames = EventFrames(PIN, kind="compensated", splat=splat)
+    ev = Events(np.full(200, 119, np.uint16), np.full(200, 89, np.uint16), np.linspace(0, 50_000, 200).astype(np.int64),
+                np.ones(200, np.int8), 120, 90)
+    for w in ([-30.0, 30.0, 0.0], [30.0, -30.0, 0.0]):  # warps far past both corners
+        img = frames.accumulate(ev, 0, 50_000, angular_velocity=np.array(w))
+        assert np.isfinite(img).all()
