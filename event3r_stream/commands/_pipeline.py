@@ -112,10 +112,8 @@ def run_recording(args: argparse.Namespace, cfg: dict[str, Any], rec: Recording,
 
     Windows start on multiples of the stride in the input's time base, or at ``start_s``."""
     camera = rec.camera or Camera.default_for(*rec.sensor_size)
-    t_first, t_last = rec.time_range()
-    stride_us = int(round(cfg["window"].get("stride_ms", 50.0) * 1000))
-    t0 = (t_first // stride_us) * stride_us if start_s is None else int(round(start_s * 1e6))
-    t1 = t_last + 1 if end_s is None else int(round(end_s * 1e6))
+    t_first = rec.time_range()[0]
+    t0, t1 = time_span(rec, cfg, start_s, end_s)
     with ExitStack() as stack:
         session = None
         if args.zenoh:  # first: listeners join, and hear a run stopped in its warm-up
@@ -132,6 +130,15 @@ def run_recording(args: argparse.Namespace, cfg: dict[str, Any], rec: Recording,
         return execute(args, cfg, camera, replay(rec, t0, t1, speed=speed), live=False,
                        total_s=max(t1 - max(t0, t_first), 0) * 1e-6, rectify_map=getattr(rec, "rectify_map", None),
                        predictor=predictor, session=session, origin_us=t0, t_end_us=t1, imu=recording_imu(rec))
+
+
+def time_span(rec: Recording, cfg: dict[str, Any], start_s: float | None, end_s: float | None) -> tuple[int, int]:
+    """``[t0, t1)`` in microseconds of an offline run over ``rec``: from ``start_s``, else the
+    first event's stride multiple; to ``end_s``, else past the last event."""
+    t_first, t_last = rec.time_range()
+    stride_us = int(round(cfg["window"].get("stride_ms", 50.0) * 1000))
+    t0 = (t_first // stride_us) * stride_us if start_s is None else int(round(start_s * 1e6))
+    return t0, t_last + 1 if end_s is None else int(round(end_s * 1e6))
 
 
 def recording_imu(rec: Recording) -> ImuInput | None:
