@@ -142,6 +142,8 @@ def _key(t_s: float) -> int:
 
 
 def _targets(recon, kept: dict[int, tuple[np.ndarray, int]], bins: int) -> KeyframeTargets:
+    """The kept keyframes' poses and landmarks as they are now, landmarks on the model grid (in
+    front of the camera, inside the grid)."""
     odo, grid = recon.geo.odometry, recon.grid
     W, H = recon.size
     ids = sorted(kept)
