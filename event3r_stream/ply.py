@@ -35,15 +35,15 @@ def decode_ply(data: bytes, source: str = "ply") -> tuple[np.ndarray, np.ndarray
     lines = data[:end].decode("ascii", errors="replace").splitlines()
     if "format binary_little_endian 1.0" not in lines:
         raise InputError(source, "only binary little-endian PLY is supported")
-    counts = [line.split()[2:3] for line in lines if line.startswith("element vertex")]
+    counts = [" ".join(line.split()[2:]) for line in lines if line.startswith("element vertex")]
     props = [tuple(line.split()[1:3][::-1]) for line in lines if line.startswith("property")]
     if len(counts) != 1 or props != _PROPERTIES:
         raise InputError(source, f"expected one vertex element with x y z confidence floats, got {props}")
-    if not (counts[0] and counts[0][0].isascii() and counts[0][0].isdigit() and len(counts[0][0]) < 19):
-        raise InputError(source, f"vertex count {' '.join(counts[0])[:20]!r} is not a number")
-    counts = [int(counts[0][0])]
+    if not (counts[0].isascii() and counts[0].isdigit() and len(counts[0]) < 19):
+        raise InputError(source, f"vertex count {counts[0][:20]!r} is not a number")
+    expected = int(counts[0]) * VERTEX_DTYPE.itemsize
     body = data[end + len(b"end_header\n") :]
-    if len(body) != counts[0] * VERTEX_DTYPE.itemsize:
-        raise InputError(source, f"vertex data is {len(body)} bytes, expected {counts[0] * VERTEX_DTYPE.itemsize}")
+    if len(body) != expected:
+        raise InputError(source, f"vertex data is {len(body)} bytes, expected {expected}")
     v = np.frombuffer(body, VERTEX_DTYPE)
     return np.column_stack([v["x"], v["y"], v["z"]]), v["confidence"].copy()
