@@ -138,3 +138,25 @@ def test_connected_camera():
         assert first is not None and first.sensor_size == (w, h)
     finally:
         source.close()
+
+
+def test_source_hands_out_a_readers_events_and_imu(real_data):
+    """DvSource over dv-processing's reader of the real recording (the camera readers' interface,
+    events and IMU): the events and IMU samples the project's own readers decode."""
+    from event3r_stream.io.inivation import DvSource
+
+    path = real_data / "dvxplorer_320x240.aedat4"
+    source = DvSource(dv.io.MonoCameraRecording(str(path)), "recording")
+    try:
+        assert source.has_imu and source.sensor_size == (320, 240)
+        got = Events.concatenate(list(source))
+        imu = source.until(2**62)
+    finally:
+        source.close()
+    with open_recording(path) as rec:
+        ours, our_imu = Events.concatenate(list(rec.chunks())), rec.imu()
+    assert all(np.array_equal(getattr(got, f), getattr(ours, f)) for f in "xytp")
+    assert len(imu) == len(our_imu) == 475 and np.array_equal(imu.t, our_imu.t)
+    np.testing.assert_allclose(imu.acc, our_imu.acc, rtol=1e-5)
+    np.testing.assert_allclose(imu.gyro, our_imu.gyro, rtol=1e-5, atol=1e-7)
+    assert len(source.until(2**62)) == 0  # each sample handed out once
