@@ -10,7 +10,7 @@ import pytest
 from conftest import random_events
 
 from event3r_stream.cli import main
-from event3r_stream.imu import GRAVITY
+from event3r_stream.imu import GRAVITY, ImuCalibration
 from event3r_stream.io import open_recording
 
 N_IMU = 200
@@ -173,3 +173,14 @@ def test_kalibr_camchain_gives_extrinsic_and_offset(tmp_path, capsys):
     (tmp_path / "bad.txt").write_text("1 0 0 0 0 2 0 0 0 0 1 0 0 0 0 1\n")
     assert main(["info", str(tmp_path), "--imu-extrinsic", str(tmp_path / "bad.txt")]) == 2
     assert "bad.txt: T_cam_imu is not a rigid transform" in capsys.readouterr().err
+
+
+def test_sorted_in_memory_keeps_the_imu_and_its_calibration(tmp_path):
+    write_ecd(tmp_path)
+    t, acc, _ = _motion()
+    with open_recording(tmp_path, sort=True) as rec:  # read whole and sorted: a MemoryRecording
+        assert rec.format == "memory"
+        rec.imu_calibration = ImuCalibration(time_offset_us=40)
+        np.testing.assert_array_equal(rec.imu().t, t + 40)
+        np.testing.assert_array_equal(rec.imu_raw().t, t)
+        np.testing.assert_allclose(rec.imu().acc, acc, atol=1e-8)
