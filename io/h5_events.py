@@ -41,10 +41,11 @@ PROBE_SECONDS = 10.0
 _probed: dict[tuple[str, int, int], bool] = {}
 
 
-def probe(path: Path, limit_s: float = PROBE_SECONDS) -> None:
+def probe(path: Path, limit_s: float | None = None) -> None:
     """Walk the file's structure in a forked child; InputError if libhdf5 does not finish in
-    ``limit_s`` (a damaged file). Other failures are left to the reader, which reports them.
-    Done once per file version (path, size, modification time); skipped where fork is missing."""
+    ``limit_s`` (default :data:`PROBE_SECONDS`; a damaged file). Other failures are left to the
+    reader, which reports them. Done once per file version (path, size, modification time);
+    skipped where fork is missing."""
     st = path.stat()
     key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
     if key in _probed or not hasattr(os, "fork"):
@@ -56,6 +57,7 @@ def probe(path: Path, limit_s: float = PROBE_SECONDS) -> None:
                 _walk(f)
         finally:
             os._exit(0)
+    limit_s = PROBE_SECONDS if limit_s is None else limit_s
     deadline = time.monotonic() + limit_s
     while os.waitpid(pid, os.WNOHANG) == (0, 0):
         if time.monotonic() > deadline:

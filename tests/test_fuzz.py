@@ -95,3 +95,23 @@ def test_the_bounds_catch_what_they_bound():
                 pass
     with pytest.raises(AssertionError, match="not one line"):
         fc.run_bounded(lambda: (_ for _ in ()).throw(fc.InputError("a", "two\nlines")), 10)
+
+
+def test_hdf5_probe_turns_a_hang_in_libhdf5_into_a_one_line_error(tmp_path, monkeypatch):
+    """The forked probe's time limit (libhdf5 loops forever on some damaged files, in native code
+    no signal interrupts; here the child's walk is made to hang the same way)."""
+    import time
+
+    from event3r_stream.errors import InputError
+    from event3r_stream.io import h5_events, open_recording
+
+    seed = next(s for s in fc.SEEDS if s.name == "project-h5")
+    folder = fc.build_seed(seed, tmp_path)
+    monkeypatch.setattr(h5_events, "_walk", lambda group: time.sleep(3600))
+    monkeypatch.setattr(h5_events, "PROBE_SECONDS", 0.5)
+    monkeypatch.setattr(h5_events, "_probed", {})
+    with pytest.raises(InputError, match="libhdf5 did not finish reading the file's structure in 0.5 s") as err:
+        open_recording(folder / seed.open)
+    assert "\n" not in str(err.value)
+    monkeypatch.undo()
+    assert open_recording(folder / seed.open).event_count() == 400  # the real walk finishes
