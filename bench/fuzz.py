@@ -51,8 +51,8 @@ def main() -> int:
                 print(f"skipped {seed.name}: {exc}")
                 continue
             runs[seed.name] = lambda ops, c=case: c.run(rng.choice(c.seed.targets), ops, bool(rng.getrandbits(1)))
-        for name, (data, check) in fc.payload_seeds().items():
-            runs[name] = lambda ops, d=data, c=check: fc.payload_case(d, c, ops)
+        for name, (data, check, repair) in fc.payload_seeds().items():
+            runs[name] = lambda ops, d=data, c=check, r=repair: fc.payload_case(d, c, ops, r if rng.getrandbits(1) else None)
         if args.only:
             runs = {k: v for k, v in runs.items() if k in args.only}
         cases, errors, spent = Counter(), Counter(), Counter()

@@ -15,6 +15,7 @@ import math
 import os
 import shutil
 import signal
+import struct
 import time
 import tracemalloc
 import warnings
@@ -400,16 +401,28 @@ def check_ply(data: bytes) -> None:
     assert pts.shape == (len(conf), 3)
 
 
-def payload_seeds() -> dict[str, tuple[bytes, Callable[[bytes], object]]]:
-    """Byte decoders by name: seed payload and the decoder with its assertions."""
-    out: dict[str, tuple[bytes, Callable[[bytes], object]]] = {
-        f"wire-{name}": (data, check_wire) for name, data in wire_seeds().items()}
-    out["ply"] = (ply_seed(), check_ply)
+Repair = Callable[[bytes], bytes]
+
+
+def wire_size_repaired(data: bytes) -> bytes:
+    """The header's body size set to the payload's (so a mutation reaches the body's decoder)."""
+    if len(data) < wire.HEADER.size:
+        return data
+    return data[:8] + struct.pack("<I", len(data) - wire.HEADER.size) + data[12:]
+
+
+def payload_seeds() -> dict[str, tuple[bytes, Callable[[bytes], object], Repair | None]]:
+    """Byte decoders by name: seed payload, the decoder with its assertions, and a repair that
+    keeps a mutated payload's framing consistent (applied to half of the cases)."""
+    out: dict[str, tuple[bytes, Callable[[bytes], object], Repair | None]] = {
+        f"wire-{name}": (data, check_wire, wire_size_repaired) for name, data in wire_seeds().items()}
+    out["ply"] = (ply_seed(), check_ply, None)
     return out
 
 
-def payload_case(seed: bytes, check: Callable[[bytes], object], ops: list[Op]) -> str:
+def payload_case(seed: bytes, check: Callable[[bytes], object], ops: list[Op], repair: Repair | None = None) -> str:
     data = mutate(seed, ops)
+    data = repair(data) if repair is not None else data
     return run_bounded(lambda: check(data), len(data))
 
 

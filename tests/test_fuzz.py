@@ -73,11 +73,11 @@ def test_file_fuzz(seed, built, tmp_path):
 @pytest.mark.parametrize("name", sorted(PAYLOADS))
 def test_payload_fuzz(name):
     """Every zenoh message type through wire.decode, and the PLY codec."""
-    seed, check = PAYLOADS[name]
+    seed, check, repair = PAYLOADS[name]
 
-    @given(ops=mutations())
-    def fuzz(ops):
-        fc.payload_case(seed, check, ops)
+    @given(ops=mutations(), repaired=st.booleans())
+    def fuzz(ops, repaired):
+        fc.payload_case(seed, check, ops, repair if repaired else None)
 
     fuzz()
 
