@@ -60,12 +60,16 @@ def open_dv_stream(url: str) -> "DvSource":
 def open_camera(serial: str | None = None) -> "DvSource":
     """Open the connected iniVation camera with ``serial`` (the first one found when None)."""
     dv = _dv()
+    found = list(dv.io.camera.discover())
+    names = ", ".join(f"{d.cameraModel} {d.serialNumber}" for d in found)
+    if not found:
+        raise InputError("--camera", "no iniVation camera is connected (dv-processing finds none on USB)")
+    if serial and serial not in [str(d.serialNumber) for d in found]:
+        raise InputError("--camera", f"no camera with serial {serial} (connected: {names})")
     try:
         reader = dv.io.camera.open(serial) if serial else dv.io.camera.open()
-    except (RuntimeError, OSError, ValueError) as exc:
-        found = ", ".join(f"{d.cameraModel} {d.serialNumber}" for d in dv.io.camera.discover()) or "none"
-        raise InputError("--camera", f"cannot open the camera {serial or ''} ({first_line(exc)}; connected: "
-                         f"{found})".replace("  ", " ")) from None
+    except Exception as exc:  # dv-processing raises RuntimeError, IndexError... from C++
+        raise InputError("--camera", f"cannot open the camera {serial or names} ({first_line(exc)})") from None
     return DvSource(reader, f"camera {reader.getCameraName()}")
 
 

@@ -127,6 +127,13 @@ def test_live_on_a_dv_stream_end_to_end(sequence, checkpoint, tmp_path):  # noqa
     np.testing.assert_allclose(np.linalg.norm(rows[:, 4:], axis=1), 1.0, atol=1e-6)
 
 
+def test_without_a_camera_live_camera_is_a_one_line_error():
+    if dv.io.camera.discover():
+        pytest.skip("a camera is connected")
+    with pytest.raises(InputError, match="no iniVation camera is connected"):
+        open_camera()
+
+
 def test_connected_camera():
     if not dv.io.camera.discover():
         pytest.skip("needs a connected iniVation camera (USB): `live --camera` cannot run without the hardware")
