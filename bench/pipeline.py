@@ -8,8 +8,9 @@
    over and over, time-shifted, so that the camera keeps revisiting the same room and the map
    stops growing; RSS is sampled every simulated minute (floor: flat once the map stops growing).
 
-   The realtime factor of the configured front end (geometric + Event3R by default) is printed
-   next to the network-only loop's on the same recording, both measured in this run.
+   The realtime factor of the configured front end (geometric + Event3R by default; with the
+   recording's IMU when it has one, and without) is printed next to the network-only loop's on
+   the same recording, all measured in this run.
 
     .venv/bin/python bench/pipeline.py [--minutes 10] [--threads N] [--checkpoint PATH] [--sequence FILE.h5]
 """
@@ -27,6 +28,7 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from event3r_stream.assembly import build_runner, load_model
+from event3r_stream.commands._pipeline import recording_imu
 from event3r_stream.config import load_config
 from event3r_stream.events import Events
 from event3r_stream.io import open_recording
@@ -79,19 +81,24 @@ def plain_loop_ms(cfg: dict, predictor, rec, out: Path) -> float:
 
 
 def front_end_ratio(cfg: dict, predictor, path: Path, out: Path) -> None:
-    """Realtime factor of the configured front end and of the network-only loop on the same
-    recording, one after the other in this run."""
+    """Realtime factor of the configured front end (with the recording's IMU when it has one, and
+    without) and of the network-only loop on the same recording, one after the other in this run."""
     factors = {}
     with open_recording(path) as rec:
-        for mode in (cfg.get("frontend", {}).get("mode", "both"), "network"):
-            mode_cfg = {**cfg, "frontend": {**cfg.get("frontend", {}), "mode": mode}}
+        mode = cfg.get("frontend", {}).get("mode", "both")
+        imu = recording_imu(rec)
+        runs = [(mode, mode, None), ("network only", "network", None)]
+        if imu is not None:
+            runs.insert(0, (f"{mode} + IMU", mode, imu))
+        for name, m, feed in runs:
+            mode_cfg = {**cfg, "frontend": {**cfg.get("frontend", {}), "mode": m}}
             t0 = (rec.time_range()[0] // 50_000) * 50_000
-            runner = build_runner(mode_cfg, rec.camera, out / f"{path.stem}_{mode}", live=False, predictor=predictor,
-                                  origin_us=t0)
-            factors[mode] = runner.run(rec.chunks(t0), rec.time_range()[1] + 1)["realtime_factor"]
-    (mode, rtf), (_, ref) = factors.items()
-    print(f"  {path.stem}: realtime factor with the {mode} front end {rtf:.2f} (floor 1.0), network only {ref:.2f} "
-          f"(same run): {rtf / ref:.2f}x")
+            runner = build_runner(mode_cfg, rec.camera, out / f"{path.stem}_{m}{'_imu' if feed else ''}", live=False,
+                                  predictor=predictor, origin_us=t0, imu=feed)
+            factors[name] = runner.run(rec.chunks(t0), rec.time_range()[1] + 1)["realtime_factor"]
+    ref = factors["network only"]
+    print(f"  {path.stem}: realtime factor (floor 1.0), same run: "
+          + ", ".join(f"{name} {rtf:.2f} ({rtf / ref:.2f}x)" for name, rtf in factors.items()))
 
 
 def looped(rec, minutes: float) -> Iterator[Events]:

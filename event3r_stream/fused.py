@@ -132,7 +132,7 @@ class FusedReconstruction:
         moved: tuple[int, ...] = ()
         if r.aligned is not None:
             self._align(r.aligned)
-        if r.new_keyframe is not None:
+        if r.new_keyframe is not None or r.aligned is not None:
             moved = self._keyframes_from_odometry(r.moved)
             if r.aligned is not None:
                 moved = tuple(sorted(set(moved) | set(self.keyframes) - {r.new_keyframe}))
@@ -200,7 +200,7 @@ class FusedReconstruction:
         moved = (moved | refined) - set(new)
         if moved and self.fmap is not None:
             self.fmap.set_poses({k: self.graph.pose(k) for k in moved if k in self.fmap})
-        self.current = new[-1]
+        self.current = new[-1] if new else self.current
         return tuple(sorted(moved))
 
     def _add_keyframe(self, k: int) -> None:
@@ -365,5 +365,7 @@ class FusedReconstruction:
 
     def summary(self) -> dict[str, Any]:
         """What the run's summary reports about the sources: their counts and learned noise scales."""
-        return {"mode": self.config.mode, "odometry": self.geo.odometry.summary(),
+        odo = self.geo.odometry
+        sources = ["events"] + (["imu"] if odo.vi is not None else []) + (["network"] if self.net is not None else [])
+        return {"mode": self.config.mode, "sources": sources, "odometry": odo.summary(),
                 "tracker": dict(self.geo.tracker.stats), "noise_scale": self.weights.summary()}

@@ -16,13 +16,17 @@ initialisation, and the IMU terms of the keyframe bundle adjustment.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..imu import GRAVITY, ImuCalibration, ImuNoise, ImuSamples
 from .sim3 import so3_exp, so3_log
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -32,13 +36,21 @@ class InertialConfig:
     enabled: bool = True  # use the recording's IMU when it has one
     noise: ImuNoise = field(default_factory=ImuNoise)
     noise_inflation: float = 2.0  # sigmas used = the noise model's times this (unmodelled errors)
-    init_keyframes: int = 8  # keyframes of one map before the initialisation is tried
-    init_min_span_s: float = 2.5  # ... spanning at least this long (the accelerometer bias needs it)
-    init_max_keyframes: int = 30  # the initialisation looks at the last this many keyframes
+    init_frames: int = 5  # poses of one map (keyframes, and tracked windows if init_frame_gap_s allows) before it is tried
+    init_min_span_s: float = 0.8  # ... spanning at least this long
+    init_retry_s: float = 0.2  # between tracked windows, tried again this often
+    init_frame_gap_s: float = 0.25  # ... at least this far apart (tracked windows' PnP poses are noisier than keyframes)
+    init_max_frames: int = 40  # the initialisation looks at the last this many
+    init_position_sigma: float = 0.01  # noise of the initialisation's position equations (m)
+    init_velocity_sigma: float = 0.01  # ... of its velocity equations (m/s)
+    refine_keyframes: int = 10  # after it, the whole map is adjusted at each of this many keyframes
     max_gravity_error: float = 0.2  # the unconstrained gravity's norm within this share of 9.81
+    max_scale_error: float = 0.1  # the scale's standard error must be under this share of it
     max_acc_bias: float = 1.5  # an accelerometer bias found larger (m/s^2): too little excitation yet
     max_gap_s: float = 0.05  # a longer stretch without samples breaks preintegration
-    bias_acc_sigma: float = 0.5  # prior sigma of the accelerometer bias at initialisation (m/s^2)
+    rest_gyro: float = 0.03  # at rest (a held window keeps its pose): mean gyro rate under this (rad/s)
+    rest_acc_std: float = 0.2  # ... and the accelerometer's spread under this (m/s^2)
+    bias_acc_sigma: float = 0.2  # prior sigma of the accelerometer bias at initialisation (m/s^2)
     bias_gyro_sigma: float = 0.05  # ... of the gyroscope bias (rad/s)
     fixed_velocity_sigma: float = 0.05  # velocity prior of a keyframe held fixed (m/s)
     fixed_bias_sigma: float = 0.02  # bias prior of a keyframe held fixed (m/s^2 and rad/s)
@@ -112,6 +124,16 @@ class Inertial:
         t = np.clip(s.t[i0:i1 + 1], t0, t1)
         return bool(len(t) and np.diff(np.concatenate([[t0], t, [t1]])).max() <= self.config.max_gap_s * 1e6)
 
+    def stationary(self, t0_s: float, t1_s: float, gyro_bias: np.ndarray) -> bool:
+        """True when the samples of ``[t0, t1]`` say the sensor is at rest: the gyro (less its
+        bias) near zero and the accelerometer steady (a pause: no events, and no motion)."""
+        s = self.samples.window(int(round(t0_s * 1e6)), int(round(t1_s * 1e6)))
+        if len(s) < 5:
+            return False
+        c = self.config
+        rate = np.linalg.norm(s.gyro.mean(axis=0) - gyro_bias)
+        return bool(rate < c.rest_gyro and s.acc.std(axis=0).max() < c.rest_acc_std)
+
     # --- preintegration --------------------------------------------------------------------
 
     def preintegrate(self, t0_s: float, t1_s: float, bias: np.ndarray | None = None
@@ -125,11 +147,17 @@ class Inertial:
     def rotation(self, t0_s: float, t1_s: float, gyro_bias: np.ndarray | None = None) -> np.ndarray:
         """``R_01`` of the camera from the gyroscope alone (camera at ``t1`` in the frame at ``t0``)."""
         bg = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias)
-        R = np.eye(3)
-        for _, gyro, dt in self.held(t0_s, t1_s):
-            R = R @ so3_exp((gyro - bg) * dt)
+        held = self.held(t0_s, t1_s)
         R_ci = self.calibration.T_cam_imu[:3, :3]
-        return R_ci @ R @ R_ci.T
+        if not held:
+            return np.eye(3)
+        steps = Rotation.from_rotvec(np.stack([(g - bg) * dt for _, g, dt in held]))
+        while len(steps) > 1:  # the ordered product, pairwise (log2 N vectorised steps)
+            odd = steps[-1] if len(steps) % 2 else None
+            steps = steps[0:len(steps) - 1:2] * steps[1::2] if odd is not None else steps[0::2] * steps[1::2]
+            if odd is not None:
+                steps = Rotation.concatenate([steps, odd])
+        return R_ci @ steps[0].as_matrix() @ R_ci.T
 
     def held(self, t0_s: float, t1_s: float) -> list[tuple[np.ndarray, np.ndarray, float]]:
         """``(acc, gyro, dt)`` of each sample held over its share of ``[t0, t1]``."""
@@ -190,10 +218,13 @@ def _tangent_basis(g: np.ndarray) -> np.ndarray:
 
 
 def _solve(pims: list, centres: list[np.ndarray], R_wc: list[np.ndarray], g_fixed: np.ndarray | None,
-           basis: np.ndarray | None, acc_jacobians: list[tuple[np.ndarray, np.ndarray]] | None = None) -> np.ndarray:
-    """Linear least squares for ``[v_0..v_n, g or dg (3 or 2), s]`` and, with ``acc_jacobians``
-    (the preintegrated position and velocity's derivatives in the accelerometer bias), a
-    correction of that bias (3) last (see :func:`initialise`)."""
+           basis: np.ndarray | None, acc_jacobians: list[tuple[np.ndarray, np.ndarray]] | None = None,
+           acc_prior: tuple[np.ndarray, float] | None = None, sigmas: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
+    """Weighted linear least squares for ``[v_0..v_n, g or dg (3 or 2), s]`` and, with
+    ``acc_jacobians`` (the preintegrated position and velocity's derivatives in the accelerometer
+    bias), a correction of that bias (3) last, held towards zero by ``acc_prior`` (the current
+    bias, its prior sigma). ``sigmas``: of the position and velocity equations (see
+    :func:`initialise`). Returns the solution and the scale's standard error."""
     n = len(centres)
     ng = 3 if g_fixed is None else 2
     nb = 0 if acc_jacobians is None else 3
@@ -222,11 +253,23 @@ def _solve(pims: list, centres: list[np.ndarray], R_wc: list[np.ndarray], g_fixe
             Jp, Jv = acc_jacobians[i]
             A[:3, s_col + 1:] = -R @ Jp
             A[3:, s_col + 1:] = -R @ Jv
-        rows.append(A)
-        rhs.append(b)
+        w = np.repeat([1.0 / sigmas[0], 1.0 / sigmas[1]], 3)[:, None]
+        rows.append(A * w)
+        rhs.append(b * w[:, 0])
+    if acc_prior is not None and nb:
+        ba, sigma = acc_prior
+        P = np.zeros((3, rows[0].shape[1]))
+        P[:, -3:] = np.eye(3) / sigma
+        rows.append(P)
+        rhs.append(-np.asarray(ba) / sigma)
     A, b = np.vstack(rows), np.concatenate(rhs)
     scale = np.maximum(np.linalg.norm(A, axis=0), 1e-12)
-    return np.linalg.lstsq(A / scale, b, rcond=None)[0] / scale
+    x = np.linalg.lstsq(A / scale, b, rcond=None)[0] / scale
+    # the scale's standard error, the stated sigmas inflated by the fit's own residual
+    dof = max(A.shape[0] - A.shape[1], 1)
+    chi2 = float(np.sum((A @ x - b) ** 2)) / dof
+    cov = np.linalg.pinv((A / scale).T @ (A / scale)) / np.outer(scale, scale)
+    return x, float(np.sqrt(max(chi2, 1.0) * max(cov[3 * n + ng, 3 * n + ng], 0.0)))
 
 
 def gravity_alignment(g: np.ndarray) -> np.ndarray:
@@ -262,7 +305,7 @@ def initialise(inertial: Inertial, ids: list[int], times: list[float], T_wc: lis
     bg = gyro_bias(inertial, times, R_wc)
     pims = [inertial.preintegrate(t0, t1, np.concatenate([np.zeros(3), bg])) for t0, t1 in zip(times[:-1], times[1:])]
     n = len(ids)
-    x = _solve(pims, centres, R_wc, None, None)
+    x, _ = _solve(pims, centres, R_wc, None, None, sigmas=(c.init_position_sigma, c.init_velocity_sigma))
     g, s = x[3 * n:3 * n + 3], x[3 * n + 3]
     gravity_error = abs(float(np.linalg.norm(g)) / GRAVITY - 1.0)
     if not (s > 0 and np.isfinite(s)) or gravity_error > c.max_gravity_error:
@@ -276,11 +319,14 @@ def initialise(inertial: Inertial, ids: list[int], times: list[float], T_wc: lis
         jac = [_acc_jacobian(inertial, t0, t1, bias, pim) for (t0, t1), pim in zip(zip(times[:-1], times[1:]), pims)]
         g0 = GRAVITY * g / np.linalg.norm(g)
         B = _tangent_basis(g0)
-        x = _solve(pims, centres, R_wc, g0, B, jac)
+        x, s_sigma = _solve(pims, centres, R_wc, g0, B, jac, (ba, c.bias_acc_sigma),
+                            (c.init_position_sigma, c.init_velocity_sigma))
         g, s, ba = g0 + B @ x[3 * n:3 * n + 2], x[3 * n + 2], ba + x[3 * n + 3:]
     g = GRAVITY * g / np.linalg.norm(g)
-    if not (s > 0 and np.isfinite(s)) or np.linalg.norm(ba) > c.max_acc_bias:
-        return None
+    log.debug("visual-inertial initialisation over %.2f s: scale %.4g +- %.2g, accelerometer bias %s",
+              times[-1] - times[0], s, s_sigma, np.round(ba, 3))
+    if not (s > 0 and np.isfinite(s)) or np.linalg.norm(ba) > c.max_acc_bias or s_sigma > c.max_scale_error * s:
+        return None  # too little excitation yet: the scale is not determined
     R = gravity_alignment(g)
     velocities = {k: R @ x[3 * i:3 * i + 3] for i, k in enumerate(ids)}
     return Initialisation(R, float(s), velocities, np.concatenate([ba, bg]), gravity_error)

@@ -168,6 +168,8 @@ class Odometry:
         self.inertial = inertial
         self.vi: dict | None = None  # the visual-inertial initialisation's figures, once made
         self._map_start = 0  # first keyframe of the current map (since the last LOST)
+        self._tracked: list[tuple[float, np.ndarray]] = []  # the current map's tracked windows (initialisation)
+        self._init_tried = -np.inf  # when the initialisation was last tried
         self._propagation: tuple[int, float, gtsam.PreintegratedCombinedMeasurements] | None = None
         self.keyframes: dict[int, OdoKeyframe] = {}
         self.landmarks: dict[int, np.ndarray] = {}  # track id -> world point
@@ -205,7 +207,11 @@ class Odometry:
     def _held(self, t_s: float) -> OdometryResult:
         """Too few tracks: no measurement. No events usually means no motion, so the pose stays,
         unless an IMU says otherwise: its propagation once initialised, else the gyro's rotation."""
-        T = self._imu_pose(t_s)
+        T = None
+        if self.inertial is not None and self._t is not None and self.inertial.stationary(self._t, t_s, self.gyro_bias):
+            T = self._T.copy()  # at rest: propagating the last keyframe's velocity would only drift
+        elif self.vi is not None:
+            T = self._imu_pose(t_s)
         if T is None:
             T = self._T.copy()
             if self.inertial is not None and self._t is not None and self.inertial.covers(self._t, t_s):
@@ -276,29 +282,68 @@ class Odometry:
         if self.inertial is None or self.vi is not None:
             return None
         ic = self.inertial.config
-        ids = [k for k in sorted(self.keyframes) if k >= self._map_start][-ic.init_max_keyframes:]
-        if len(ids) < ic.init_keyframes or self.keyframes[ids[-1]].t_s - self.keyframes[ids[0]].t_s < ic.init_min_span_s:
+        ids = self._map_keyframes()
+        frames = self._init_frames()
+        self._init_tried = frames[-1][0] if frames else self._init_tried
+        if len(ids) < 2 or len(frames) < ic.init_frames or frames[-1][0] - frames[0][0] < ic.init_min_span_s:
             return None
-        init = initialise(self.inertial, ids, [self.keyframes[k].t_s for k in ids], [self.keyframes[k].T_wc for k in ids])
+        init = initialise(self.inertial, list(range(len(frames))), [t for t, _, _ in frames], [T for _, T, _ in frames])
         if init is None:
             return None
         G = Sim3(init.R, np.zeros(3), init.scale)
         self._map_world(G)
-        for k in ids:
-            self.keyframes[k].velocity = init.velocities[k]
-            self.keyframes[k].bias = init.bias.copy()
-        self.vi = {"t_s": self.keyframes[ids[-1]].t_s, "keyframes": len(ids), "scale": init.scale,
+        for i, (_, _, k) in enumerate(frames):
+            if k is not None:
+                self.keyframes[k].velocity = init.velocities[i]
+                self.keyframes[k].bias = init.bias.copy()
+        self.vi = {"t_s": frames[-1][0], "frames": len(frames), "scale": init.scale,
                    "gravity_error": init.gravity_error, "initial_bias": init.bias.tolist()}
+        ids = [k for k in ids if self.keyframes[k].velocity is not None]
         self._local_bundle(ids[-1], chain=ids, first_bias_prior=True)
         return G
+
+    def _init_frames(self) -> list[tuple[float, np.ndarray, int | None]]:
+        """``(t, T_wc, keyframe id or None)`` of the current map's keyframes (bundle-adjusted)
+        and of its tracked windows between them, at least ``init_frame_gap_s`` apart: the
+        initialisation needs more poses than a slow camera makes keyframes."""
+        gap = self.inertial.config.init_frame_gap_s
+        keyframes = [(self.keyframes[k].t_s, self.keyframes[k].T_wc, k) for k in self._map_keyframes()]
+        times = np.array([t for t, _, _ in keyframes])
+        frames = list(keyframes)
+        for t, T in self._tracked:
+            if not len(times) or np.abs(times - t).min() >= gap:
+                frames.append((t, T, None))
+        frames.sort(key=lambda f: f[0])
+        out: list[tuple[float, np.ndarray, int | None]] = []
+        for f in frames:  # thin to the gap, keeping every keyframe
+            if out and f[0] - out[-1][0] < gap and f[2] is None:
+                continue
+            out.append(f)
+        return out[-self.inertial.config.init_max_frames:]
+
+    def _map_keyframes(self) -> list[int]:
+        return [k for k in sorted(self.keyframes) if k >= self._map_start]
+
+    def _refining(self) -> bool:
+        """True for the first ``refine_keyframes`` keyframes after the initialisation: while the
+        scale and the accelerometer bias settle, the whole map is adjusted with the IMU."""
+        if self.vi is None:
+            return False
+        after = [k for k in self._map_keyframes() if self.keyframes[k].t_s > self.vi["t_s"]]
+        return 0 < len(after) <= self.inertial.config.refine_keyframes and len(self._map_keyframes()) > self.config.window
+
+    @staticmethod
+    def _map_pose(G: Sim3, T: np.ndarray) -> np.ndarray:
+        """``T_wc`` under the world similarity ``x -> s R x``."""
+        out = np.eye(4)
+        out[:3, :3] = G.R @ T[:3, :3]
+        out[:3, 3] = G.s * (G.R @ T[:3, 3])
+        return out
 
     def _map_world(self, G: Sim3) -> None:
         """Apply the similarity ``x -> s R x`` to every pose, landmark and world ray."""
         def pose(T: np.ndarray) -> np.ndarray:
-            out = np.eye(4)
-            out[:3, :3] = G.R @ T[:3, :3]
-            out[:3, 3] = G.s * (G.R @ T[:3, 3])
-            return out
+            return self._map_pose(G, T)
 
         for kf in self.keyframes.values():
             kf.T_wc = pose(kf.T_wc)
@@ -444,12 +489,21 @@ class Odometry:
             aligned = self._initialise_inertial()
             if aligned is not None:
                 moved = list(self.keyframes)
+            elif self._refining():
+                moved = sorted(set(moved) | set(self._local_bundle(n, chain=self._map_keyframes(), first_bias_prior=True)))
             self._T = self.keyframes[n].T_wc.copy()
             self.counts[KEYFRAME] += 1
             return OdometryResult(self._T.copy(), KEYFRAME, n, int(mask.sum()), outliers, new_keyframe=n,
                                   moved=tuple(k for k in moved if k != n), aligned=aligned)
         self.counts[TRACKED] += 1
-        return OdometryResult(T_wc, TRACKED, self._current, int(mask.sum()), outliers)
+        aligned = None
+        if self.inertial is not None and self.vi is None:
+            self._tracked.append((t_s, T_wc))
+            if t_s - self._init_tried >= self.inertial.config.init_retry_s:
+                aligned = self._initialise_inertial()
+                T_wc = self._T.copy()  # mapped with the world when it was initialised
+        return OdometryResult(T_wc, TRACKED, self._current, int(mask.sum()), outliers, aligned=aligned,
+                              moved=() if aligned is None else tuple(self.keyframes))
 
     def _wants_keyframe(self, t_s: float, kf: OdoKeyframe, ids: np.ndarray, uv: np.ndarray, tracked: int) -> bool:
         c = self.config
@@ -473,6 +527,7 @@ class Odometry:
         self._ref = (t_s, T.copy(), ids, uv)
         self._rays = {}
         self._map_start = max(self.keyframes, default=-1) + 1
+        self._tracked = []
         self.counts[LOST] += 1
         return OdometryResult(T.copy(), LOST, self._current, 0, np.zeros(0, np.int64))
 
@@ -550,7 +605,8 @@ class Odometry:
             observed = set(used)  # keyframes of an older map in the chain are held where they are
             used = sorted(observed | set(terms.ids))
             fixed = {k for k in used if k not in window or k not in observed} or {used[0]}
-            terms.fixed = fixed & set(terms.ids)
+            # a whole chain (initialisation, refinement): only the gauge's pose is held
+            terms.fixed = fixed & set(terms.ids) - ({used[0]} if chain is not None else set())
         else:
             fixed = {k for k in used if k not in window}
             free = [k for k in used if k not in fixed]

@@ -7,7 +7,7 @@ from evo.core.trajectory import PoseTrajectory3D
 
 from event3r_stream.mapping import synthetic as syn
 from event3r_stream.mapping.posegraph import PoseGraph
-from event3r_stream.mapping.sim3 import Sim3
+from event3r_stream.mapping.sim3 import Sim3, so3_exp
 
 N = 60
 SIGMAS = np.full(7, 0.01)
@@ -180,3 +180,24 @@ def test_a_replaced_factor_moves_the_graph_to_the_new_measurement():
     graph.update(extra_iterations=5)
     np.testing.assert_allclose(graph.pose(1).t, [0.0, 0.0, 3.0], atol=1e-3)
     assert len(graph.factor_ids()) == 1
+
+
+def test_transform_maps_every_pose_and_keeps_the_factors(loop) -> None:
+    """A world made metric and gravity-aligned: every S_wk becomes G S_wk, the gauge prior with
+    it, the relative factors still hold, and the graph goes on taking keyframes."""
+    T, odo = loop
+    n = 12
+    g = odometry_graph(T[:n], odo[: n - 1])
+    before = g.poses()
+    chi_before = [g.factor_chi2(fid) for fid in g.factor_ids()]
+    G = Sim3(so3_exp(np.array([0.2, -0.4, 1.0])), np.zeros(3), 2.5)
+    g.transform(G)
+    after = g.poses()
+    for k, S in before.items():
+        np.testing.assert_allclose((G @ S).matrix(), after[k].matrix(), atol=1e-6)
+    np.testing.assert_allclose([g.factor_chi2(fid) for fid in g.factor_ids()], chi_before, atol=1e-6)
+    g.add_keyframe(n, after[n - 1] @ odo[n - 1])
+    g.add_between(n - 1, n, odo[n - 1], SIGMAS)
+    g.update()
+    np.testing.assert_allclose(g.pose(n).matrix(), (after[n - 1] @ odo[n - 1]).matrix(), atol=1e-3)
+    np.testing.assert_allclose(g.pose(0).matrix(), (G @ before[0]).matrix(), atol=1e-6)  # the prior moved too

@@ -34,7 +34,7 @@ class GeometricConfig:
     """``[frontend]`` settings of the geometric source (nested ``tracker`` / ``odometry`` tables)."""
 
     frame_kind: str = "count"
-    imu_frame_kind: str = "compensated"  # with an IMU: its gyro turns each window's events to the centre time
+    imu_frame_kind: str = "count"  # with an IMU ("compensated": its gyro turns each window's events to the centre time)
     events_per_pixel: float = 1.0  # the frame holds at least this many events per pixel (from 2 windows at most)
     rot_sigma: float = 0.003  # stated noise of a keyframe-to-keyframe rotation (rad)
     trans_sigma: float = 0.02  # ... of its translation, relative to the baseline plus the scene depth / 100
