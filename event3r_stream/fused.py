@@ -132,7 +132,7 @@ class FusedReconstruction:
         moved: tuple[int, ...] = ()
         if r.aligned is not None:
             self._align(r.aligned)
-        if r.new_keyframe is not None or r.aligned is not None:
+        if r.new_keyframe is not None:
             moved = self._keyframes_from_odometry(r.moved)
             if r.aligned is not None:
                 moved = tuple(sorted(set(moved) | set(self.keyframes) - {r.new_keyframe}))

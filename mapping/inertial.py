@@ -38,7 +38,6 @@ class InertialConfig:
     noise_inflation: float = 2.0  # sigmas used = the noise model's times this (unmodelled errors)
     init_frames: int = 5  # poses of one map (keyframes, and tracked windows if init_frame_gap_s allows) before it is tried
     init_min_span_s: float = 0.8  # ... spanning at least this long
-    init_retry_s: float = 0.2  # between tracked windows, tried again this often
     init_frame_gap_s: float = 0.25  # ... at least this far apart (tracked windows' PnP poses are noisier than keyframes)
     init_max_frames: int = 40  # the initialisation looks at the last this many
     init_position_sigma: float = 0.01  # noise of the initialisation's position equations (m)
@@ -313,10 +312,11 @@ def initialise(inertial: Inertial, ids: list[int], times: list[float], T_wc: lis
     # on |g| = 9.81, with the accelerometer bias (numeric derivatives of the preintegration):
     # a bias of 0.05 m/s^2 against a hand-held camera's 0.5 m/s^2 would cost 5% of the scale
     ba = np.zeros(3)
-    for _ in range(4):
+    for it in range(3):
         bias = np.concatenate([ba, bg])
-        pims = [inertial.preintegrate(t0, t1, bias) for t0, t1 in zip(times[:-1], times[1:])]
-        jac = [_acc_jacobian(inertial, t0, t1, bias, pim) for (t0, t1), pim in zip(zip(times[:-1], times[1:]), pims)]
+        if it:  # about the bias found (the first pass reuses the zero-bias preintegration)
+            pims = [inertial.preintegrate(t0, t1, bias) for t0, t1 in zip(times[:-1], times[1:])]
+        jac = [_acc_jacobian(pim, bias) for pim in pims]
         g0 = GRAVITY * g / np.linalg.norm(g)
         B = _tangent_basis(g0)
         x, s_sigma = _solve(pims, centres, R_wc, g0, B, jac, (ba, c.bias_acc_sigma),
@@ -332,17 +332,14 @@ def initialise(inertial: Inertial, ids: list[int], times: list[float], T_wc: lis
     return Initialisation(R, float(s), velocities, np.concatenate([ba, bg]), gravity_error)
 
 
-def _acc_jacobian(inertial: Inertial, t0: float, t1: float, bias: np.ndarray,
-                  pim: gtsam.PreintegratedCombinedMeasurements, eps: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """d(delta p)/d(b_a) and d(delta v)/d(b_a) of the preintegration (3x3 each), numerically."""
-    Jp, Jv = np.zeros((3, 3)), np.zeros((3, 3))
-    for k in range(3):
-        b = bias.copy()
-        b[k] += eps
-        q = inertial.preintegrate(t0, t1, b)
-        Jp[:, k] = (q.deltaPij() - pim.deltaPij()) / eps
-        Jv[:, k] = (q.deltaVij() - pim.deltaVij()) / eps
-    return Jp, Jv
+def _acc_jacobian(pim: gtsam.PreintegratedCombinedMeasurements, bias: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """d(delta p)/d(b_a) and d(delta v)/d(b_a) of the preintegration (3x3 each): gtsam's
+    prediction from the identity state differentiated in the bias, its tangent (in the predicted
+    body frame) turned back by delta R."""
+    H1, H2 = np.zeros((9, 9), order="F"), np.zeros((9, 6), order="F")
+    pim.predict(gtsam.NavState(), make_bias(bias), H1, H2)
+    R = pim.deltaRij().matrix()
+    return R @ H2[3:6, 0:3], R @ H2[6:9, 0:3]
 
 
 # --- bundle adjustment terms ----------------------------------------------------------------

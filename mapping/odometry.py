@@ -169,7 +169,6 @@ class Odometry:
         self.vi: dict | None = None  # the visual-inertial initialisation's figures, once made
         self._map_start = 0  # first keyframe of the current map (since the last LOST)
         self._tracked: list[tuple[float, np.ndarray]] = []  # the current map's tracked windows (initialisation)
-        self._init_tried = -np.inf  # when the initialisation was last tried
         self._propagation: tuple[int, float, gtsam.PreintegratedCombinedMeasurements] | None = None
         self.keyframes: dict[int, OdoKeyframe] = {}
         self.landmarks: dict[int, np.ndarray] = {}  # track id -> world point
@@ -284,7 +283,6 @@ class Odometry:
         ic = self.inertial.config
         ids = self._map_keyframes()
         frames = self._init_frames()
-        self._init_tried = frames[-1][0] if frames else self._init_tried
         if len(ids) < 2 or len(frames) < ic.init_frames or frames[-1][0] - frames[0][0] < ic.init_min_span_s:
             return None
         init = initialise(self.inertial, list(range(len(frames))), [t for t, _, _ in frames], [T for _, T, _ in frames])
@@ -496,14 +494,9 @@ class Odometry:
             return OdometryResult(self._T.copy(), KEYFRAME, n, int(mask.sum()), outliers, new_keyframe=n,
                                   moved=tuple(k for k in moved if k != n), aligned=aligned)
         self.counts[TRACKED] += 1
-        aligned = None
         if self.inertial is not None and self.vi is None:
             self._tracked.append((t_s, T_wc))
-            if t_s - self._init_tried >= self.inertial.config.init_retry_s:
-                aligned = self._initialise_inertial()
-                T_wc = self._T.copy()  # mapped with the world when it was initialised
-        return OdometryResult(T_wc, TRACKED, self._current, int(mask.sum()), outliers, aligned=aligned,
-                              moved=() if aligned is None else tuple(self.keyframes))
+        return OdometryResult(T_wc, TRACKED, self._current, int(mask.sum()), outliers)
 
     def _wants_keyframe(self, t_s: float, kf: OdoKeyframe, ids: np.ndarray, uv: np.ndarray, tracked: int) -> bool:
         c = self.config
