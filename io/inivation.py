@@ -139,14 +139,18 @@ class DvSource:
         with self._cv:
             self._cv.notify_all()
 
+    def _malformed(self, exc: InputError) -> None:
+        """A batch the reader gave that is not valid: counted and its error kept, never raised."""
+        with self._cv:
+            self.malformed += 1
+            self.last_error = str(exc)
+
     def _add_events(self, arr: np.ndarray) -> None:
         w, h = self.sensor_size
         try:
             ev = Events.from_arrays(arr["x"], arr["y"], arr["timestamp"], arr["polarity"], w, h, source=self.key)
         except InputError as exc:
-            with self._cv:
-                self.malformed += 1
-                self.last_error = str(exc)
+            self._malformed(exc)
             return
         with self._cv:
             self.received += 1
@@ -164,9 +168,7 @@ class DvSource:
         try:
             samples = ImuSamples.checked(t, acc, gyro, self.key)
         except InputError as exc:
-            with self._cv:
-                self.malformed += 1
-                self.last_error = str(exc)
+            self._malformed(exc)
             return
         with self._cv:
             self._imu.append(samples)
