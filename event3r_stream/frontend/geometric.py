@@ -88,8 +88,9 @@ class GeometricSource:
             a = min(max(0, i - self._min_events // 2), len(ev) - self._min_events)
             ev = Events(ev.x[a:a + self._min_events], ev.y[a:a + self._min_events], ev.t[a:a + self._min_events],
                         ev.p[a:a + self._min_events], ev.width, ev.height)
-        if len(ev):
-            t0, dt = min(t0, int(ev.t[0])), max(window.t_end_us, int(ev.t[-1]) + 1) - min(t0, int(ev.t[0]))
+        if len(ev):  # a span centred on the window's reference time, where a compensated frame is turned to
+            half = max(window.t_ref_us - min(t0, int(ev.t[0])), max(window.t_end_us, int(ev.t[-1]) + 1) - window.t_ref_us)
+            t0, dt = window.t_ref_us - half, 2 * half
         return self.frames(ev, t0, dt, self._angular_velocity(imu))
 
     def _angular_velocity(self, imu: ImuSamples | None) -> np.ndarray | None:
