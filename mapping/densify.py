@@ -28,6 +28,7 @@ class DensifyConfig:
     prior_weight: float = 0.5  # the network's weight at a pixel, against the landmarks' kernel weight
     min_landmarks: int = 5  # fewer: the keyframe's scale cannot be measured
     min_weight: float = 0.5  # landmarks alone give a pixel depth where their kernel weight reaches this
+    max_deviation: float = 4.0  # landmarks further than this many robust sigmas from the median log depth are dropped
 
 
 @dataclass(frozen=True)
@@ -52,11 +53,24 @@ def _splat(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray) -> tuple[
     return total, count
 
 
+def _plausible(z: np.ndarray, config: DensifyConfig) -> np.ndarray:
+    """Finite positive depths within ``max_deviation`` robust sigmas (1.4826 MAD) of the median
+    log depth: a landmark triangulated from too little parallax lands near infinity (or behind)
+    and, spread by the kernel, would paint a whole region at that depth."""
+    ok = np.isfinite(z) & (z > 0)
+    if ok.sum() < 3:
+        return ok
+    logz = np.log(np.where(ok, z, 1.0))
+    med = np.median(logz[ok])
+    sigma = max(1.4826 * float(np.median(np.abs(logz[ok] - med))), 0.05)
+    return ok & (np.abs(logz - med) <= config.max_deviation * sigma)
+
+
 def landmark_depth(shape: tuple[int, int], uv: np.ndarray, z: np.ndarray, config: DensifyConfig = DensifyConfig()
                    ) -> CorrectedDepth:
     """Semi-dense depth from landmarks alone: the kernel-weighted (log) depth of the landmarks
     around each pixel, where their weight passes ``min_weight``; nothing elsewhere."""
-    keep = np.isfinite(z) & (z > 0)
+    keep = _plausible(z, config)
     total, count = _splat(shape, uv[keep], np.log(z[keep]))
     s = config.sigma_px
     w = gaussian_filter(count, s, mode="constant") * (2 * np.pi * s * s)
@@ -78,7 +92,7 @@ def correct_depth(net_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, config: 
     u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, W - 1) if len(uv) else np.zeros(0, np.int64)
     v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, H - 1) if len(uv) else np.zeros(0, np.int64)
     at = net[v, u] if len(uv) else np.zeros(0)
-    keep = np.isfinite(z) & (z > 0) & np.isfinite(at)
+    keep = _plausible(z, config) & np.isfinite(at)
     ones = np.isfinite(net).astype(np.float64)
     if keep.sum() < config.min_landmarks:
         return CorrectedDepth(net, ones, float("nan"), int(keep.sum()))

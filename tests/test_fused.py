@@ -356,6 +356,18 @@ def test_correct_depth_brings_the_network_to_the_landmarks_scale_and_shape():
     assert np.all(out.conf >= 1.0) and out.conf[near].mean() > out.conf[far].mean() + 1
 
 
+def test_a_landmark_triangulated_near_infinity_does_not_paint_its_region():
+    """A few landmarks at 100x the scene's depth (too little parallax) are dropped by the robust
+    gate: the depth around them stays the scene's, from the landmarks alone and corrected."""
+    truth, net, uv, z, _ = depth_scene()
+    z = z.copy()
+    z[:3] *= 100.0
+    iu, iv = np.rint(uv[:3]).astype(int).T
+    for out in (densify.landmark_depth(truth.shape, uv, z), densify.correct_depth(net, uv, z)):
+        assert out.landmarks == len(z) - 3
+        np.testing.assert_allclose(out.depth[iv, iu], truth[iv, iu], rtol=0.3)
+
+
 def test_correct_depth_with_too_few_landmarks_leaves_the_scale_unmeasured():
     """Fewer than ``min_landmarks`` usable landmarks (here 4, and landmarks with invalid depth that
     do not count): the scale is NaN and the network depth is returned as it is, for the caller to
