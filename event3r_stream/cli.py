@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 from types import ModuleType
@@ -91,8 +92,12 @@ def _run(chosen: str | None, argv: list[str], name: str) -> int:
 
 
 def _interrupted(name: str) -> int:
-    with interrupts.blocked():  # a second signal now would write its line into the middle of this one
-        print(f"{name}: interrupted", file=sys.stderr, flush=True)
+    # a second signal waits for the line to be out, then exits quietly: blocking signals in this
+    # thread alone did not hold them (another thread took one, and its handler ran between the
+    # line's text and its newline); one write has no such gap
+    with interrupts.deferred():
+        sys.stderr.flush()
+        os.write(2, f"{name}: interrupted\n".encode())
         interrupts.said_last_line()
     return interrupts.exit_code()
 

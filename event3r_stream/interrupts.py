@@ -187,20 +187,6 @@ def deferred() -> Iterator[None]:
                 raise KeyboardInterrupt
 
 
-@contextmanager
-def blocked() -> Iterator[None]:
-    """SIGINT and SIGTERM held back while the block runs (delivered at its end), where the
-    platform can (POSIX)."""
-    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-
-
 def said_last_line() -> None:
     """The command has printed its last line (interrupted, an error): a hard exit adds none."""
     _state.quiet = True
