@@ -114,6 +114,7 @@ def test_publish_events_sends_the_imu_before_each_event_packet(tmp_path, hub, en
     np.testing.assert_array_equal(got.t, imu.t + 300)  # in the events' time base
     np.testing.assert_allclose(got.acc, imu.acc, rtol=1e-6)
     np.testing.assert_array_equal(imu_sub.T_cam_imu, _T())
+    assert wait_until(lambda: len(order) >= 22)  # this wildcard subscriber may hear the last ones later
     kinds = [k for k, _ in order]
     assert kinds == ["imu", "events"] * 11  # each 20 ms window's IMU just before its events; the rest before the end
     assert "published 250 IMU samples" in capsys.readouterr().out
