@@ -200,7 +200,7 @@ class FusedReconstruction:
         moved = (moved | refined) - set(new)
         if moved and self.fmap is not None:
             self.fmap.set_poses({k: self.graph.pose(k) for k in moved if k in self.fmap})
-        self.current = new[-1] if new else self.current
+        self.current = new[-1]
         return tuple(sorted(moved))
 
     def _add_keyframe(self, k: int) -> None:

@@ -283,6 +283,8 @@ class Odometry:
         ic = self.inertial.config
         ids = self._map_keyframes()
         frames = self._init_frames()
+        if frames:  # tracked windows older than the oldest frame it would use are not needed again
+            self._tracked = [f for f in self._tracked if f[0] >= frames[0][0]]
         if len(ids) < 2 or len(frames) < ic.init_frames or frames[-1][0] - frames[0][0] < ic.init_min_span_s:
             return None
         init = initialise(self.inertial, list(range(len(frames))), [t for t, _, _ in frames], [T for _, T, _ in frames])
@@ -330,18 +332,10 @@ class Odometry:
         after = [k for k in self._map_keyframes() if self.keyframes[k].t_s > self.vi["t_s"]]
         return 0 < len(after) <= self.inertial.config.refine_keyframes and len(self._map_keyframes()) > self.config.window
 
-    @staticmethod
-    def _map_pose(G: Sim3, T: np.ndarray) -> np.ndarray:
-        """``T_wc`` under the world similarity ``x -> s R x``."""
-        out = np.eye(4)
-        out[:3, :3] = G.R @ T[:3, :3]
-        out[:3, 3] = G.s * (G.R @ T[:3, 3])
-        return out
-
     def _map_world(self, G: Sim3) -> None:
         """Apply the similarity ``x -> s R x`` to every pose, landmark and world ray."""
         def pose(T: np.ndarray) -> np.ndarray:
-            return self._map_pose(G, T)
+            return (G @ Sim3.from_pose(T, 1.0)).T_wc
 
         for kf in self.keyframes.values():
             kf.T_wc = pose(kf.T_wc)
@@ -662,10 +656,6 @@ class Odometry:
             return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3))
         X = np.stack([x for x in found if x is not None])
         return kfr.ids[sel], kfr.uv[sel], _in_camera(kfr.T_wc, X) / kfr.unit
-
-    def relative(self, a: int, b: int) -> np.ndarray:
-        """``T_ab`` (4x4, world units): keyframe b's camera in keyframe a's frame."""
-        return _inverse(self.keyframes[a].T_wc) @ self.keyframes[b].T_wc
 
     def relative_sim(self, a: int, T_wc: np.ndarray | int) -> Sim3:
         """``S_ab`` between keyframe ``a`` and a keyframe id or a pose, in ``a``'s own unit

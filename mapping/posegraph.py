@@ -112,8 +112,7 @@ class PoseGraph:
         self._pending_touched.add(kf)
         if self._prior is None:
             self._prior = (kf, initial)
-            noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(self.config.prior_sigmas))
-            self._pending_graph.add(gtsam.PriorFactorSimilarity3(key(kf), initial.to_gtsam(), noise))
+            self._pending_graph.add(self._prior_factor())
             self._pending_ids.append(-1)
 
     def add_between(self, a: int, b: int, measured: Sim3 | RelativePose, sigmas: np.ndarray | None = None,
@@ -174,20 +173,29 @@ class PoseGraph:
         gravity-aligned. ISAM2 is rebuilt from the factors: a one-off cost."""
         self.update()
         poses = self.poses()
-        self._isam = self._new_isam()
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         kf0, S0 = self._prior
         self._prior = (kf0, G @ S0)
-        graph.add(gtsam.PriorFactorSimilarity3(key(kf0), (G @ S0).to_gtsam(),
-                                               gtsam.noiseModel.Diagonal.Sigmas(_sigmas(self.config.prior_sigmas))))
-        fids = list(self._factors)
-        for fid in fids:
-            graph.add(self._gtsam_factor(self._factors[fid]))
+        self._isam = self._new_isam()
+        values = gtsam.Values()
         for kf, S in poses.items():
             values.insert(key(kf), (G @ S).to_gtsam())
-        result = self._isam.update(graph, values)
-        for fid, idx in zip(fids, list(result.getNewFactorsIndices())[1:]):
+        result = self._isam.update(self._full_graph(), values)
+        for fid, idx in zip(self._factors, list(result.getNewFactorsIndices())[1:]):
             self._factors[fid].isam_index = int(idx)
+
+    def _prior_factor(self) -> gtsam.NonlinearFactor:
+        kf, S = self._prior
+        noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(self.config.prior_sigmas))
+        return gtsam.PriorFactorSimilarity3(key(kf), S.to_gtsam(), noise)
+
+    def _full_graph(self) -> gtsam.NonlinearFactorGraph:
+        """The gauge prior first, then every factor in id order."""
+        graph = gtsam.NonlinearFactorGraph()
+        if self._prior is not None:
+            graph.add(self._prior_factor())
+        for f in self._factors.values():
+            graph.add(self._gtsam_factor(f))
+        return graph
 
     # --- optimizing ---------------------------------------------------------------------------
 
@@ -305,13 +313,7 @@ class PoseGraph:
 
     def batch_optimize(self, max_iterations: int = 100) -> dict[int, Sim3]:
         """Levenberg-Marquardt over all current factors from the current estimate (a check, offline)."""
-        graph = gtsam.NonlinearFactorGraph()
-        if self._prior is not None:
-            kf, S = self._prior
-            noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(self.config.prior_sigmas))
-            graph.add(gtsam.PriorFactorSimilarity3(key(kf), S.to_gtsam(), noise))
-        for f in self._factors.values():
-            graph.add(self._gtsam_factor(f))
+        graph = self._full_graph()
         values = gtsam.Values()
         for kf, S in self.poses().items():
             values.insert(key(kf), S.to_gtsam())
