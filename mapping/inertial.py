@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..imu import GRAVITY, ImuCalibration, ImuNoise, ImuSamples
 from .sim3 import so3_exp, so3_log
@@ -146,24 +145,22 @@ class Inertial:
     def rotation(self, t0_s: float, t1_s: float, gyro_bias: np.ndarray | None = None) -> np.ndarray:
         """``R_01`` of the camera from the gyroscope alone (camera at ``t1`` in the frame at ``t0``)."""
         bg = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias)
-        held = self.held(t0_s, t1_s)
+        _, gyro, dt = self.held_arrays(t0_s, t1_s)
         R_ci = self.calibration.T_cam_imu[:3, :3]
-        if not held:
+        if not len(dt):
             return np.eye(3)
-        steps = Rotation.from_rotvec(np.stack([(g - bg) * dt for _, g, dt in held]))
-        while len(steps) > 1:  # the ordered product, pairwise (log2 N vectorised steps)
-            odd = steps[-1] if len(steps) % 2 else None
-            steps = steps[0:len(steps) - 1:2] * steps[1::2] if odd is not None else steps[0::2] * steps[1::2]
-            if odd is not None:
-                steps = Rotation.concatenate([steps, odd])
-        return R_ci @ steps[0].as_matrix() @ R_ci.T
+        return R_ci @ _ordered_product((gyro - bg) * dt[:, None]) @ R_ci.T
 
     def held(self, t0_s: float, t1_s: float) -> list[tuple[np.ndarray, np.ndarray, float]]:
         """``(acc, gyro, dt)`` of each sample held over its share of ``[t0, t1]``."""
+        return list(zip(*self.held_arrays(t0_s, t1_s)))
+
+    def held_arrays(self, t0_s: float, t1_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`held` as arrays: acc (N,3), gyro (N,3), dt (N,) in seconds."""
         s = self.samples
         t0, t1 = int(round(t0_s * 1e6)), int(round(t1_s * 1e6))
         if t1 <= t0 or not len(s):
-            return []
+            return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
         i0 = max(int(np.searchsorted(s.t, t0, side="right")) - 1, 0)
         i1 = int(np.searchsorted(s.t, t1, side="left"))
         idx = np.arange(i0, max(i1, i0 + 1))
@@ -171,7 +168,25 @@ class Inertial:
         end = np.minimum(np.append(s.t[idx[1:]], t1), t1)
         dt = (end - start) * 1e-6
         keep = dt > 0
-        return list(zip(s.acc[idx][keep], s.gyro[idx][keep], dt[keep]))
+        return s.acc[idx][keep], s.gyro[idx][keep], dt[keep]
+
+
+def _ordered_product(rotvecs: np.ndarray) -> np.ndarray:
+    """``Exp(w_0) Exp(w_1) ... Exp(w_n)`` of rotation vectors (N, 3): Rodrigues on the whole
+    batch, then the ordered product pairwise (log2 N batched matrix products)."""
+    theta = np.linalg.norm(rotvecs, axis=1)[:, None, None]
+    W = np.zeros((len(rotvecs), 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -rotvecs[:, 2], rotvecs[:, 1], -rotvecs[:, 0]
+    W -= W.transpose(0, 2, 1)
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5, (1 - np.cos(safe)) / safe ** 2)
+    M = np.eye(3) + a * W + b * (W @ W)
+    while len(M) > 1:
+        even = len(M) - len(M) % 2
+        M = np.concatenate([M[0:even:2] @ M[1:even:2], M[even:]])
+    return M[0]
 
 
 # --- initialisation -------------------------------------------------------------------------
@@ -190,18 +205,20 @@ class Initialisation:
 
 
 def gyro_bias(inertial: Inertial, times: list[float], R_wc: list[np.ndarray], iterations: int = 4) -> np.ndarray:
-    """The gyroscope bias that best explains the keyframes' visual rotations (Gauss-Newton on
-    the gyro-only integration, numeric Jacobian: 3 unknowns)."""
-    bg = np.zeros(3)
+    """The gyroscope bias that best explains the keyframes' visual rotations: Gauss-Newton on
+    each pair's gyro-only rotation, linearised in the bias once (numeric Jacobian about zero,
+    as VINS-Mono does with the preintegration's), so each pair is integrated four times."""
     pairs = list(zip(times[:-1], times[1:], R_wc[:-1], R_wc[1:]))
-
-    def residual(b: np.ndarray) -> np.ndarray:
-        return np.concatenate([so3_log(inertial.rotation(t0, t1, b).T @ (Ri.T @ Rj)) for t0, t1, Ri, Rj in pairs])
-
+    h = 1e-4
+    R0 = [inertial.rotation(t0, t1) for t0, t1, _, _ in pairs]
+    J = [np.stack([so3_log(R.T @ inertial.rotation(t0, t1, d)) / h for d in np.eye(3) * h], axis=1)
+         for R, (t0, t1, _, _) in zip(R0, pairs)]
+    visual = [Ri.T @ Rj for _, _, Ri, Rj in pairs]
+    bg = np.zeros(3)
     for _ in range(iterations):
-        r = residual(bg)
-        J = np.stack([(residual(bg + d) - r) / 1e-4 for d in np.eye(3) * 1e-4], axis=1)
-        step = np.linalg.lstsq(J, -r, rcond=None)[0]
+        r = np.concatenate([so3_log((R @ so3_exp(Jp @ bg)).T @ V) for R, Jp, V in zip(R0, J, visual)])
+        A = -np.concatenate(J)  # d r / d bg to first order
+        step = np.linalg.lstsq(A, -r, rcond=None)[0]
         bg = bg + step
         if np.linalg.norm(step) < 1e-6:
             break

@@ -15,9 +15,13 @@ whether the window became a keyframe. No trained weight is involved.
 * **Tracking.** PnP-RANSAC of the tracked landmarks from the constant-velocity prediction, then
   Levenberg-Marquardt on the inliers; outlier tracks are reported for the tracker to drop.
 * **Keyframes** by parallax since the last keyframe (rotation-compensated) and by the share of
-  its landmarks still tracked. A keyframe triangulates the tracks seen by an earlier keyframe of
-  the window at enough angle, then runs a local bundle adjustment (``mapping.bundle``) over the
-  last ``window`` keyframes.
+  the landmarks it held that are still tracked. A keyframe triangulates the tracks seen by an
+  earlier keyframe of the window at enough angle, and those born since (no keyframe saw them)
+  from the window where each was first tracked, then runs a local bundle adjustment
+  (``mapping.bundle``) over the last ``window`` keyframes. When that leaves the previous
+  keyframe's median depth more than ``max_scale_jump`` times off, the triangulation and the
+  adjustment are undone (new landmarks that agree with a bad pose, outnumbering the old ones,
+  had rescaled the map; counted in ``rejected_bundles``).
 * **Failures are counted, never raised**: a window with too few tracks keeps the last pose
   (``HELD``: pauses with no events, textureless views); PnP that fails re-initialises from the
   last pose with the old scale (``LOST``).
@@ -65,11 +69,13 @@ class OdometryConfig:
     pnp_px: float = 2.0  # PnP RANSAC threshold (pixels)
     min_pnp_inliers: int = 12
     keyframe_parallax_px: float = 8.0  # rotation-compensated median parallax since the last keyframe
-    keyframe_tracked: float = 0.6  # new keyframe when fewer of its landmarks are still tracked
+    keyframe_tracked: float = 0.5  # new keyframe when fewer of its landmarks are still tracked
     max_keyframe_gap_s: float = 1.0
     min_angle_deg: float = 1.0  # triangulation angle of a new landmark
+    first_seen_angle_deg: float = 2.0  # ... from where its track began (an unrefined PnP pose: noisier)
     max_reprojection_px: float = 3.0  # landmark observations worse than this after BA are removed
     window: int = 6  # keyframes in the local bundle adjustment
+    max_scale_jump: float = 2.0  # a new keyframe's adjustment that scales the map by more is undone
     bundle: BundleConfig = field(default_factory=BundleConfig)
 
 
@@ -96,10 +102,20 @@ class OdoKeyframe:
     T_wc: np.ndarray
     ids: np.ndarray  # track ids seen (int64)
     uv: np.ndarray  # their undistorted pixels (N, 2)
-    landmarks_seen: int = 0  # tracked landmarks when it was made
+    landmarks_seen: int = 0  # landmarks it saw once made (triangulated and adjusted)
     unit: float = 1.0  # world units per the keyframe's own unit (changes when the world is made metric)
     velocity: np.ndarray | None = None  # with an IMU: world velocity (m/s) and bias [acc, gyro]
     bias: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    """The map before a new keyframe's triangulation and bundle adjustment."""
+
+    keyframe: int  # the keyframe before the new one
+    depth: float  # its median landmark depth
+    states: dict[int, tuple]  # the window's keyframes: pose, velocity and bias (the last two with an IMU)
+    landmarks: dict[int, np.ndarray]
 
 
 def _bearings(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -174,12 +190,14 @@ class Odometry:
         self.landmarks: dict[int, np.ndarray] = {}  # track id -> world point
         self.retired: dict[int, np.ndarray] = {}  # landmarks of maps given up on LOST (their keyframes keep them)
         self.counts = {s: 0 for s in (INIT, ROTATION, TRACKED, KEYFRAME, HELD, LOST)}
+        self.rejected_bundles = 0  # keyframe adjustments undone for rescaling the map (_scale_jumped)
         self._T = np.eye(4) if origin is None else np.asarray(origin, dtype=np.float64)
         self._prev_T = self._T.copy()
         self._prev_t: float | None = None
         self._t: float | None = None
         self._ref: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None  # t, T_wc, ids, uv
         self._rays: dict[int, np.ndarray] = {}  # before initialisation: track id -> world bearing
+        self._first: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}  # live track id -> (t, T_wc, uv) where first tracked
         self._scale_hint: float | None = None  # median landmark depth to re-initialise with
         self._current = -1
 
@@ -344,6 +362,8 @@ class Odometry:
             for j, X in store.items():
                 store[j] = G.s * (G.R @ X)
         self._rays = {j: G.R @ f for j, f in self._rays.items()}
+        mapped: dict[int, np.ndarray] = {}  # tracks share their window's pose: map each once
+        self._first = {j: (t, mapped.setdefault(id(T), pose(T)), p) for j, (t, T, p) in self._first.items()}
         self._T, self._prev_T = pose(self._T), pose(self._prev_T)
         if self._ref is not None:
             t, T, ids, uv = self._ref
@@ -383,8 +403,8 @@ class Odometry:
         self._rays = {}
         kf0 = self._add_keyframe(t_ref, T_ref, ids_ref, uv_ref)
         kf1 = self._add_keyframe(t_s, T_cur, ids, uv)
-        self.keyframes[kf1].landmarks_seen = len(self.landmarks)
         moved = self._local_bundle(kf1)
+        self.keyframes[kf1].landmarks_seen = self._seen_landmarks(kf1)
         self._T = self.keyframes[kf1].T_wc.copy()
         self.counts[KEYFRAME] += 1
         return OdometryResult(self._T.copy(), KEYFRAME, kf1, int(inl.sum()), common[~inl], new_keyframe=kf1,
@@ -472,12 +492,18 @@ class Odometry:
         for j in outliers:
             self.landmarks.pop(int(j), None)
         self._advance(t_s, T_wc)
+        self._remember_first(t_s, T_wc, ids, uv)
         kf = self.keyframes[self._current]
         if self._wants_keyframe(t_s, kf, ids, uv, int(mask.sum())):
+            previous = self._current
             n = self._add_keyframe(t_s, T_wc, ids, uv)
-            self.keyframes[n].landmarks_seen = int(mask.sum())
+            before = self._snapshot(previous, n)
             self._triangulate(n)
             moved = self._local_bundle(n)
+            if self._scale_jumped(before):
+                self._restore(before)
+                moved = []
+            self.keyframes[n].landmarks_seen = self._seen_landmarks(n)
             aligned = self._initialise_inertial()
             if aligned is not None:
                 moved = list(self.keyframes)
@@ -503,6 +529,12 @@ class Odometry:
         moved = _project(_bearings(kf.uv[ia], self.K) @ R_ck.T, self.K) - uv[ib]
         return float(np.median(np.linalg.norm(moved, axis=1))) > c.keyframe_parallax_px
 
+    def _remember_first(self, t_s: float, T_wc: np.ndarray, ids: np.ndarray, uv: np.ndarray) -> None:
+        """Keep each live track's first tracked pose and pixel: a track born between keyframes is
+        triangulated from there (a wider baseline than the next keyframe pair gives)."""
+        first = self._first
+        self._first = {j: first.get(j) or (t_s, T_wc, p) for j, p in zip(ids.tolist(), uv)}
+
     def _lost(self, t_s: float, ids: np.ndarray, uv: np.ndarray) -> OdometryResult:
         """PnP failed: re-initialise from the predicted pose, keeping the scale of the map."""
         T = self.predicted(t_s)
@@ -513,6 +545,7 @@ class Odometry:
         self._advance(t_s, T)
         self._ref = (t_s, T.copy(), ids, uv)
         self._rays = {}
+        self._first = {}
         self._map_start = max(self.keyframes, default=-1) + 1
         self._tracked = []
         self.counts[LOST] += 1
@@ -536,11 +569,35 @@ class Odometry:
         self._current = n
         return n
 
+    def _snapshot(self, previous: int, n: int) -> "_Snapshot":
+        """What :meth:`_restore` puts back after keyframe ``n``'s triangulation and adjustment."""
+        states = {j: (kf.T_wc.copy(), kf.velocity, kf.bias) for j in self._window(n) for kf in [self.keyframes[j]]}
+        return _Snapshot(previous, self._median_depth(previous), states, dict(self.landmarks))
+
+    def _scale_jumped(self, before: "_Snapshot") -> bool:
+        """True when the new keyframe's landmarks and bundle adjustment changed the previous
+        keyframe's median landmark depth more than ``max_scale_jump`` times: new landmarks that
+        agree with a bad pose and outnumber the old ones, and the map rescaled to fit them (its
+        depth then drifts without bound). A refinement moves it far less."""
+        if before.keyframe not in self.keyframes or not np.isfinite(before.depth):
+            return False
+        ratio = self._median_depth(before.keyframe) / before.depth
+        return not (1 / self.config.max_scale_jump <= ratio <= self.config.max_scale_jump)
+
+    def _restore(self, before: "_Snapshot") -> None:
+        """Undo a keyframe's triangulation and bundle adjustment (see :meth:`_scale_jumped`)."""
+        for j, (T, velocity, bias) in before.states.items():
+            kf = self.keyframes[j]
+            kf.T_wc, kf.velocity, kf.bias = T, velocity, bias
+        self.landmarks = before.landmarks
+        self.rejected_bundles += 1
+
     def _window(self, n: int) -> list[int]:
         return sorted(self.keyframes)[-self.config.window:]
 
     def _triangulate(self, n: int) -> None:
-        """New landmarks from the tracks of keyframe ``n`` that an older window keyframe saw."""
+        """New landmarks from the tracks of keyframe ``n`` that an older window keyframe saw, or
+        else from where each was first tracked."""
         c = self.config
         new = self.keyframes[n]
         fresh = ~np.isin(new.ids, np.fromiter(self.landmarks, np.int64, len(self.landmarks)))
@@ -549,17 +606,39 @@ class Odometry:
                 break
             old = self.keyframes[k]
             common, ia, ib = np.intersect1d(old.ids, new.ids[fresh], return_indices=True)
-            if not len(common):
-                continue
-            ib = np.flatnonzero(fresh)[ib]
-            X, ang = triangulate(old.T_wc, new.T_wc, _bearings(old.uv[ia], self.K), _bearings(new.uv[ib], self.K))
-            Xa, Xb = _in_camera(old.T_wc, X), _in_camera(new.T_wc, X)
-            err = np.maximum(np.linalg.norm(_project(Xa, self.K) - old.uv[ia], axis=1),
-                             np.linalg.norm(_project(Xb, self.K) - new.uv[ib], axis=1))
-            good = (Xa[:, 2] > 0) & (Xb[:, 2] > 0) & (ang > np.radians(c.min_angle_deg)) & (err < c.max_reprojection_px)
-            for j, x in zip(common[good], X[good]):
+            if len(common):
+                ib = np.flatnonzero(fresh)[ib]
+                fresh[ib[self._add_landmarks(common, [old.T_wc] * len(ia), old.uv[ia], new.T_wc, new.uv[ib],
+                                             c.min_angle_deg)]] = False
+        first = [(i, *self._first[int(j)]) for i, j in zip(np.flatnonzero(fresh), new.ids[fresh]) if int(j) in self._first]
+        first = [(i, T, p) for i, t, T, p in first if t < new.t_s]
+        if first:
+            ib = np.array([i for i, _, _ in first])
+            self._add_landmarks(new.ids[ib], [T for _, T, _ in first], np.array([p for _, _, p in first]), new.T_wc,
+                                new.uv[ib], c.first_seen_angle_deg)
+
+    def _add_landmarks(self, ids: np.ndarray, T_a: list[np.ndarray], uv_a: np.ndarray, T_b: np.ndarray,
+                       uv_b: np.ndarray, min_angle_deg: float) -> np.ndarray:
+        """Triangulate tracks seen at ``uv_a`` from poses ``T_a`` (one per track) and at ``uv_b``
+        from ``T_b``; keep those in front of both, at enough angle and reprojecting well. Returns
+        the mask of those kept."""
+        c = self.config
+        good = np.zeros(len(ids), bool)
+        groups: dict[int, list[int]] = {}
+        for i, T in enumerate(T_a):
+            groups.setdefault(id(T), []).append(i)
+        for rows in groups.values():
+            rows = np.array(rows)
+            Ta = T_a[rows[0]]
+            X, ang = triangulate(Ta, T_b, _bearings(uv_a[rows], self.K), _bearings(uv_b[rows], self.K))
+            Xa, Xb = _in_camera(Ta, X), _in_camera(T_b, X)
+            err = np.maximum(np.linalg.norm(_project(Xa, self.K) - uv_a[rows], axis=1),
+                             np.linalg.norm(_project(Xb, self.K) - uv_b[rows], axis=1))
+            ok = (Xa[:, 2] > 0) & (Xb[:, 2] > 0) & (ang > np.radians(min_angle_deg)) & (err < c.max_reprojection_px)
+            for j, x in zip(ids[rows][ok], X[ok]):
                 self.landmarks[int(j)] = x
-            fresh[ib[good]] = False
+            good[rows[ok]] = True
+        return good
 
     def _local_bundle(self, n: int, chain: list[int] | None = None, first_bias_prior: bool = False) -> list[int]:
         """Bundle adjustment over the window's keyframes (or over ``chain``); removes observations
@@ -639,6 +718,9 @@ class Odometry:
 
     # --- results --------------------------------------------------------------------------
 
+    def _seen_landmarks(self, k: int) -> int:
+        return sum(int(j) in self.landmarks for j in self.keyframes[k].ids)
+
     def _median_depth(self, k: int) -> float:
         kfr = self.keyframes[k]
         X = [self.landmarks[int(j)] for j in kfr.ids if int(j) in self.landmarks]
@@ -669,7 +751,7 @@ class Odometry:
 
     def summary(self) -> dict:
         """Counts by status and, with an IMU, the initialisation and the last keyframe's bias."""
-        out: dict = {"counts": dict(self.counts)}
+        out: dict = {"counts": dict(self.counts), "rejected_bundles": self.rejected_bundles}
         if self.inertial is not None:
             last = self.keyframes.get(self._current)
             bias = None if last is None or last.bias is None else last.bias

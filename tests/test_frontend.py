@@ -20,9 +20,10 @@ import frontend_scenes as fs
 from event3r_stream.frontend.geometric import GeometricConfig, GeometricSource
 from event3r_stream.frontend.weights import SourceWeights, WeightsConfig
 from event3r_stream.mapping import synthetic
+from event3r_stream.mapping.geometry import umeyama
 from event3r_stream.mapping.bundle import Observations, bundle_adjust, reprojection_errors
-from event3r_stream.mapping.odometry import (HELD, INIT, KEYFRAME, LOST, ROTATION, TRACKED, Odometry, _bearings,
-                                             triangulate)
+from event3r_stream.mapping.odometry import (HELD, INIT, KEYFRAME, LOST, ROTATION, TRACKED, Odometry, OdometryConfig,
+                                             _bearings, triangulate)
 from event3r_stream.mapping.sim3 import so3_exp
 from event3r_stream.mapping.tracks import FeatureTracker
 
@@ -245,6 +246,80 @@ def test_wrong_tracks_are_rejected_and_reported():
 
 
 # --- the tracker on event frames ---------------------------------------------------------------
+
+
+def angle_deg(X: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """The angle at point ``X`` between the rays from two camera centres."""
+    a, b = X - T_a[:3, 3], X - T_b[:3, 3]
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
+
+
+def test_tracks_born_between_keyframes_are_triangulated_at_the_next():
+    """Points come into view one by one between keyframes (their tracks start at a tracked
+    window, which no keyframe saw): at the next keyframe each is triangulated from where its
+    track began, and lands where the point is (within 3% of its distance, against the map's
+    other landmarks)."""
+    X = fs.cloud(500, seed=5)
+    T = fs.smooth_trajectory(N, span=1.0)
+    born = np.random.default_rng(5).integers(0, N // 2, len(X))
+    born[:150] = 0  # enough points from the start for the initialisation
+    rng = np.random.default_rng(105)
+    odo = Odometry(K, OdometryConfig(keyframe_parallax_px=30.0))  # keyframes far apart: tracks are born between
+    first_seen: dict[int, int] = {}
+    fresh, placed = [], []
+    for k, Tk in enumerate(T):
+        ids, uv = fs.tracks(Tk, X, K, W, H, rng, noise_px=0.3)
+        keep = born[ids] <= k
+        ids, uv = ids[keep], uv[keep]
+        for j in ids.tolist():
+            first_seen.setdefault(j, k)
+        previous = max(odo.keyframes, default=None)
+        r = odo.step(DT * k, ids, uv)
+        if r.new_keyframe is None or previous is None or r.status != KEYFRAME or not odo.initialized:
+            continue
+        t_prev = odo.keyframes[previous].t_s
+        # born after the previous keyframe, seen from far enough apart for the angle a landmark needs
+        between = [j for j in ids.tolist() if DT * first_seen[j] > t_prev + 1e-9
+                   and angle_deg(X[j], T[first_seen[j]], Tk) > 1.25 * odo.config.first_seen_angle_deg]
+        fresh += between
+        placed += [j for j in between if j in odo.landmarks]
+    assert len(fresh) > 30, len(fresh)
+    assert len(placed) > 0.8 * len(fresh), (len(placed), len(fresh))
+    # the map is up to a similarity: align its other landmarks with the truth, then judge these
+    others = [j for j in odo.landmarks if j not in set(placed)]
+    S = umeyama(np.stack([odo.landmarks[j] for j in others]), X[others])
+    err = [np.linalg.norm(S.apply(odo.landmarks[j]) - X[j]) / np.linalg.norm(X[j] - T[first_seen[j]][:3, 3])
+           for j in placed if j in odo.landmarks]
+    check_accuracy(np.median(err) < 0.03, f"median point error {np.median(err):.3f} of the depth")
+
+
+def test_a_keyframe_adjustment_that_rescales_the_map_is_undone():
+    """A bundle adjustment that leaves the map three times bigger (what new landmarks that agree
+    with a bad pose do to it) is undone: the keyframes keep their poses and the map its depth,
+    the rejection is counted, and tracking goes on."""
+    X = fs.cloud(400, seed=3)
+    T = fs.smooth_trajectory(N, span=1.0)
+    results, odo = run_odometry(T[:20], X, seed=3)
+    assert odo.initialized
+    real = odo._local_bundle
+
+    def rescaling(n, **kw):
+        moved = real(n, **kw)
+        c = odo.keyframes[n].T_wc[:3, 3].copy()
+        for j in odo.landmarks:
+            odo.landmarks[j] = c + 3.0 * (odo.landmarks[j] - c)
+        for k in odo._window(n):
+            odo.keyframes[k].T_wc[:3, 3] = c + 3.0 * (odo.keyframes[k].T_wc[:3, 3] - c)
+        return moved
+
+    depth_before = odo._median_depth(max(odo.keyframes))
+    odo._local_bundle = rescaling
+    more, _ = run_odometry(T[20:], X, seed=4, odo=odo, t0=20 * DT)
+    made = [r for r in more if r.status == KEYFRAME]
+    assert made and odo.rejected_bundles == len(made)
+    assert all(r.status in MOVING for r in more)
+    assert 0.8 < odo._median_depth(max(odo.keyframes)) / depth_before < 1.25
+    assert odo.summary()["rejected_bundles"] == len(made)
 
 
 def test_tracker_follows_the_moving_pattern_with_stable_ids():

@@ -43,6 +43,17 @@ def test_gyro_rotation_matches_the_orientation_change():
     assert np.degrees(np.linalg.norm(so3_log(R.T @ want))) < 0.05
 
 
+def test_gyro_rotation_equals_the_preintegrated_one_under_a_bias():
+    """The gyro-only rotation (batched) agrees with gtsam's preintegrated rotation for the same
+    gyro bias (to 0.002 degrees: the two integrate differently), over an odd and an even number
+    of samples."""
+    inertial = _inertial(motion.imu(2.0, bias=BIAS))
+    for t0, t1 in ((0.2, 0.5005), (0.7, 1.9)):
+        pim = inertial.preintegrate(t0, t1, BIAS)
+        R = inertial.rotation(t0, t1, BIAS[3:])
+        assert np.degrees(np.linalg.norm(so3_log(R.T @ pim.deltaRij().matrix()))) < 2e-3
+
+
 def _visual_world(times, scale: float, R_vw: np.ndarray) -> list[np.ndarray]:
     """The keyframes as a monocular map would hold them: rotated and scaled arbitrarily."""
     out = []
