@@ -24,7 +24,9 @@ whether the window became a keyframe. No trained weight is involved.
   had rescaled the map; counted in ``rejected_bundles``).
 * **Failures are counted, never raised**: a window with too few tracks keeps the last pose
   (``HELD``: pauses with no events, textureless views); PnP that fails re-initialises from the
-  last pose with the old scale (``LOST``).
+  predicted pose with the old scale (``LOST``), and while the new map waits for parallax its
+  windows move on at the velocity of the last keyframes (for ``max_carry_s`` at most: the camera
+  did not stop because tracking did).
 * **With an IMU** (``mapping.inertial``): once a map has ``init_keyframes`` keyframes, the
   visual-inertial initialisation finds gravity, the metric scale, the velocities and the gyro
   bias, and the whole odometry world is mapped once by that similarity (the step's ``aligned``);
@@ -71,6 +73,7 @@ class OdometryConfig:
     keyframe_parallax_px: float = 8.0  # rotation-compensated median parallax since the last keyframe
     keyframe_tracked: float = 0.5  # new keyframe when fewer of its landmarks are still tracked
     max_keyframe_gap_s: float = 1.0
+    max_carry_s: float = 0.3  # after LOST, the last velocity carries the position this long while re-initialising
     min_angle_deg: float = 1.0  # triangulation angle of a new landmark
     first_seen_angle_deg: float = 2.0  # ... from where its track began (an unrefined PnP pose: noisier)
     max_reprojection_px: float = 3.0  # landmark observations worse than this after BA are removed
@@ -199,6 +202,7 @@ class Odometry:
         self._rays: dict[int, np.ndarray] = {}  # before initialisation: track id -> world bearing
         self._first: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}  # live track id -> (t, T_wc, uv) where first tracked
         self._scale_hint: float | None = None  # median landmark depth to re-initialise with
+        self._carry: tuple[float, np.ndarray, np.ndarray] | None = None  # after LOST: (t, position, velocity)
         self._current = -1
 
     @property
@@ -401,6 +405,7 @@ class Odometry:
         self._advance(t_s, T_cur)
         self._ref = None
         self._rays = {}
+        self._carry = None
         kf0 = self._add_keyframe(t_ref, T_ref, ids_ref, uv_ref)
         kf1 = self._add_keyframe(t_s, T_cur, ids, uv)
         moved = self._local_bundle(kf1)
@@ -428,6 +433,10 @@ class Odometry:
         if T_imu is not None:
             T = T.copy()
             T[:3, 3] = T_imu[:3, 3]
+        elif self._carry is not None:  # a map starting again after LOST: the camera did not stop
+            t0, p0, v = self._carry
+            T = T.copy()
+            T[:3, 3] = p0 + v * min(t_s - t0, self.config.max_carry_s)
         f_w = _bearings(uv, self.K) @ T[:3, :3].T
         for j, f in zip(ids.tolist(), f_w):
             self._rays.setdefault(j, f)
@@ -536,8 +545,12 @@ class Odometry:
         self._first = {j: first.get(j) or (t_s, T_wc, p) for j, p in zip(ids.tolist(), uv)}
 
     def _lost(self, t_s: float, ids: np.ndarray, uv: np.ndarray) -> OdometryResult:
-        """PnP failed: re-initialise from the predicted pose, keeping the scale of the map."""
+        """PnP failed: re-initialise from the predicted pose, keeping the scale of the map (and,
+        until it has, moving on at the last velocity: see :meth:`_rotation_result`)."""
         T = self.predicted(t_s)
+        kfs = [self.keyframes[k] for k in self._map_keyframes()[-3:]]  # bundle-adjusted: steadier than the last step
+        if len(kfs) >= 2 and kfs[-1].t_s > kfs[0].t_s:
+            self._carry = (t_s, T[:3, 3].copy(), (kfs[-1].T_wc[:3, 3] - kfs[0].T_wc[:3, 3]) / (kfs[-1].t_s - kfs[0].t_s))
         depths = [self._median_depth(k) for k in list(self.keyframes)[-2:]]
         depths = [d for d in depths if np.isfinite(d)]
         self._scale_hint = float(np.median(depths)) if depths else self._scale_hint

@@ -322,6 +322,33 @@ def test_a_keyframe_adjustment_that_rescales_the_map_is_undone():
     assert odo.summary()["rejected_bundles"] == len(made)
 
 
+def test_after_a_lost_track_the_pose_moves_on_while_the_map_starts_again():
+    """Every track is replaced at once mid-sweep (PnP has no landmark: LOST). While the new map
+    waits for parallax its windows get their rotation, and their position moves on at the
+    velocity of the last keyframes instead of stopping where tracking was lost."""
+    X = fs.cloud(400, seed=9)
+    T = fs.smooth_trajectory(N, span=1.0)
+    lost_at = 20
+    config = OdometryConfig(init_parallax_px=4.0, max_carry_s=0.3)  # a re-initialisation of a few windows
+    rng = np.random.default_rng(109)
+    odo = Odometry(K, config)
+    results = []
+    for k, Tk in enumerate(T):
+        ids, uv = fs.tracks(Tk, X, K, W, H, rng, noise_px=0.3)
+        results.append(odo.step(DT * k, ids + (10_000 if k >= lost_at else 0), uv))
+    statuses = [r.status for r in results]
+    assert statuses[lost_at] == LOST, statuses
+    waiting = [k for k in range(lost_at + 1, N) if statuses[k] == ROTATION]
+    assert len(waiting) >= 2, statuses
+    before = [k for k in range(lost_at) if statuses[k] in MOVING]
+    S = umeyama(np.stack([results[k].T_wc[:3, 3] for k in before]), np.stack([T[k][:3, 3] for k in before]))
+    for k in waiting:
+        moved = np.linalg.norm(T[k][:3, 3] - T[lost_at][:3, 3])
+        err = np.linalg.norm(S.apply(results[k].T_wc[:3, 3]) - T[k][:3, 3])
+        if DT * (k - lost_at) <= config.max_carry_s:
+            check_accuracy(err < 0.35 * moved, f"window {k}: {err:.3f} m off after {moved:.3f} m")
+
+
 def test_tracker_follows_the_moving_pattern_with_stable_ids():
     """On the event frames of the room scene, corners are tracked from window to window: a track
     keeps its id and stays on the scene point it started on (within 1-2 pixels over 15
