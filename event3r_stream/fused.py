@@ -112,7 +112,8 @@ class FusedReconstruction:
         self._factors: dict[str, dict[int, float]] = {"geometric": {}, "network": {}}  # id -> noise scale at add
         self._odometry_factor: dict[int, tuple[int, int]] = {}  # keyframe k -> (previous keyframe, factor id)
         self._net_depth: dict[int, np.ndarray] = {}  # the network's depth of the latest keyframes
-        self._unanchored: list[tuple[int, float]] = []  # (index, t_s) of windows before the first keyframes
+        self._unanchored: list[tuple[int, float, np.ndarray | None]] = []  # windows before the first keyframes:
+        # (index, t_s, T_wc by rotation; None when held: no events, no motion)
 
     # --- the loop ------------------------------------------------------------------------
 
@@ -147,7 +148,7 @@ class FusedReconstruction:
             if r.keyframe < 0:
                 self.counts["rotation_only"] += 1
         self.counts[status] += 1
-        revised = self._revise_unanchored(r.keyframe, index, t_s)
+        revised = self._revise_unanchored(r.keyframe, index, t_s, None if r.status == HELD else r.T_wc)
         anchor = None
         T_wc = r.T_wc
         if r.keyframe in self.keyframes:
@@ -156,12 +157,16 @@ class FusedReconstruction:
             T_wc = (self.graph.pose(r.keyframe) @ S_kc).T_wc
         return WindowPose(index, t_s, T_wc, max(r.keyframe, 0), float(r.inliers), status, moved, anchor, revised)
 
-    def _revise_unanchored(self, kf: int, index: int, t_s: float) -> tuple[tuple[int, int, np.ndarray], ...]:
+    def _revise_unanchored(self, kf: int, index: int, t_s: float, T_wc: np.ndarray | None
+                           ) -> tuple[tuple[int, int, np.ndarray], ...]:
         """Windows placed before the odometry initialised got its rotation only; once the first two
         keyframes exist, those between them are placed on the motion between the two (rotation
-        and translation interpolated in time), anchored on the first."""
+        and translation interpolated in time), and those before the first that were measured
+        (``T_wc`` not None) keep their rotation and move back along that motion for
+        ``max_carry_s`` at most (the camera moved while the map waited for parallax, or for
+        tracks that stayed in view); all anchored on the first."""
         if kf not in self.keyframes:
-            self._unanchored.append((index, t_s))
+            self._unanchored.append((index, t_s, T_wc))
             return ()
         if not self._unanchored:
             return ()
@@ -170,13 +175,24 @@ class FusedReconstruction:
         pending, self._unanchored = self._unanchored, []
         if not later:
             return ()
+        odo = self.geo.odometry
         t0, t1 = self.keyframes[first], self.keyframes[later[0]]
-        between = [(i, t) for i, t in pending if t0 <= t <= t1 and t1 > t0]
-        if not between:
+        if t1 <= t0:
             return ()
-        T_01 = self.geo.odometry.relative_sim(first, later[0]).T_wc  # in the first's unit
-        T = interpolate(tum_rows([t0, t1], np.stack([np.eye(4), T_01])), [t for _, t in between])
-        return tuple((i, first, T_kc) for (i, _), T_kc in zip(between, T))
+        T_01 = odo.relative_sim(first, later[0]).T_wc  # in the first's unit
+        between = [(i, t) for i, t, _ in pending if t0 <= t <= t1]
+        out = []
+        if between:
+            T = interpolate(tum_rows([t0, t1], np.stack([np.eye(4), T_01])), [t for _, t in between])
+            out = [(i, first, T_kc) for (i, _), T_kc in zip(between, T)]
+        velocity = T_01[:3, 3] / (t1 - t0)
+        carry = self.geo.config.odometry.max_carry_s
+        for i, t, T_w in pending:
+            if t < t0 and T_w is not None:
+                T_kc = odo.relative_sim(first, T_w).T_wc
+                T_kc[:3, 3] = -velocity * min(t0 - t, carry)
+                out.append((i, first, T_kc))
+        return tuple(sorted(out, key=lambda x: x[0]))
 
     def _remember(self, t_s: float, vox: np.ndarray, enc: Any) -> None:
         self._recent[t_s] = _Window(t_s, vox.astype(np.float16), enc)

@@ -17,6 +17,7 @@ import re
 import tomllib
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -24,7 +25,9 @@ import frontend_scenes as fs
 from event3r_stream.assembly import build_reconstruction
 from event3r_stream.frontend.network import NetworkSource
 from event3r_stream.frontend.weights import SourceWeights
+from event3r_stream.frontend.geometric import GeometricConfig, GeometricSource
 from event3r_stream.fused import FusedConfig, FusedReconstruction
+from event3r_stream.mapping.geometry import umeyama
 from event3r_stream.mapping import densify, synthetic
 from event3r_stream.mapping.posegraph import PoseGraph
 from event3r_stream.mapping.sim3 import Sim3, so3_exp
@@ -447,3 +450,31 @@ def test_the_written_trajectory_follows_the_optimised_keyframes():
     assert written["ate_rmse"] < 0.02 * written["path_length"], written
     early = sorted(revised)  # they move now (the rotation-only poses stood at the origin)
     assert np.ptp(placed[early, :3, 3], axis=0).max() > 0.2 * np.ptp(scene.truth[early, :3, 3], axis=0).max()
+
+
+def test_windows_before_a_restarted_reference_move_back_along_the_first_motion():
+    """The first three windows show noise, so the odometry's reference starts again once the room
+    comes into view and the map's first keyframe is later. The windows measured by rotation
+    only before that keyframe are placed back along the map's first motion (the camera moved
+    meanwhile), for ``max_carry_s`` at most, instead of standing where the reference began."""
+    scene, windows = fs.room_event_scene()
+    W, H = fs.EVENT_SIZE
+    noise = cv2.GaussianBlur(np.random.default_rng(0).integers(0, 255, (H, W)).astype(np.uint8), (0, 0), 1.0)
+    poses, recon = run_loop("geometric", windows, scene.truth, frames={k: noise for k in range(3)})
+    final = recon.keyframe_poses()
+    first = min(final)
+    k0 = round(recon.keyframes[first] / DT)  # the window that became the first keyframe
+    carry = recon.geo.config.odometry.max_carry_s
+    early = [i for i in range(k0) if DT * (k0 - i) <= carry]
+    revised = {i: (kf, T) for p in poses for i, kf, T in p.revised}
+    assert early and set(early) <= set(revised), (k0, sorted(revised))
+
+    def placed(kf: int, T_kc: np.ndarray) -> np.ndarray:
+        return (final[kf] @ Sim3(T_kc[:3, :3], T_kc[:3, 3], 1.0)).T_wc[:3, 3]
+
+    later = [p for p in poses if p.anchor is not None]  # the estimate onto the truth, from these
+    S = umeyama(np.stack([placed(*p.anchor) for p in later]), scene.truth[[p.index for p in later], :3, 3])
+    for i in early:
+        moved = np.linalg.norm(scene.truth[i, :3, 3] - scene.truth[k0, :3, 3])
+        err = np.linalg.norm(S.apply(placed(*revised[i])) - scene.truth[i, :3, 3])
+        assert err < 0.5 * moved, (i, err, moved)
