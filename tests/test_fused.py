@@ -429,7 +429,8 @@ def test_the_frontend_package_is_shipped():
 def test_the_written_trajectory_follows_the_optimised_keyframes():
     """Every window measured against a keyframe carries its anchor (keyframe, T_kc), so the runner
     writes it on the keyframe's final optimised pose; the windows placed before the odometry
-    initialised are revised onto the motion between the first two keyframes. Placed that way the
+    initialised are revised onto the motion between the first two keyframes, each anchored on the
+    nearer of the two. Placed that way the
     trajectory is at least as good as the poses as they streamed out, and the revised early
     windows move with the camera instead of standing at the origin."""
     scene, _ = fs.room_event_scene()
@@ -440,6 +441,9 @@ def test_the_written_trajectory_follows_the_optimised_keyframes():
     k0 = [p.status for p in poses].index(KEYFRAME)
     assert set(range(k0, len(poses))) <= set(anchors)  # from the init keyframe on, every window
     assert revised and set(revised) <= set(range(k0))  # earlier windows, placed when the odometry initialised
+    first, second = sorted(final)[:2]
+    t0, t1 = recon.keyframes[first], recon.keyframes[second]
+    assert all(kf == (first if DT * i - t0 <= t1 - DT * i else second) for i, (kf, _) in revised.items())
     anchors.update(revised)
     placed = trajectory(poses).copy()
     for i, (kf, T_kc) in anchors.items():
