@@ -9,9 +9,12 @@ whether the window became a keyframe. No trained weight is involved.
   under ``init_parallax_px`` (median, pixels) the motion is (close to) a pure rotation: the
   window gets a rotation and no translation (``ROTATION``), fitted against the world rays of
   every track seen so far (landmarks at infinity), so that it does not drift as the reference
-  moves on (when too few of its tracks remain). Once there is parallax, a 5-point RANSAC essential matrix gives the relative pose and
-  the inliers are triangulated; the map's scale is set so that the reference's median landmark
-  depth is ``depth_scale``.
+  moves on (when too few of its tracks remain). Once there is parallax, a 5-point RANSAC
+  essential matrix gives the relative pose (or the homography, where it has over
+  ``homography_share`` of the two models' scores, as ORB-SLAM selects them, and its
+  decomposition is not ambiguous: a scene that is mostly one plane) and the inliers are
+  triangulated; the map's scale is set so that the reference's median landmark depth is
+  ``depth_scale``.
 * **Tracking.** PnP-RANSAC of the tracked landmarks from the constant-velocity prediction, then
   Levenberg-Marquardt on the inliers; outlier tracks are reported for the tracker to drop.
 * **Keyframes** by parallax since the last keyframe (rotation-compensated) and by the share of
@@ -68,6 +71,7 @@ class OdometryConfig:
     init_min_inliers: int = 40
     depth_scale: float = 1.0  # the reference's median landmark depth at initialisation (world units)
     ransac_px: float = 1.0  # essential-matrix RANSAC threshold (pixels)
+    homography_share: float = 0.45  # initialise from the homography when its score share is over this (ORB-SLAM3)
     pnp_px: float = 2.0  # PnP RANSAC threshold (pixels)
     min_pnp_inliers: int = 12
     keyframe_parallax_px: float = 8.0  # rotation-compensated median parallax since the last keyframe
@@ -168,6 +172,32 @@ def triangulate(T_wa: np.ndarray, T_wb: np.ndarray, f_a: np.ndarray, f_b: np.nda
 
 def _in_camera(T_wc: np.ndarray, X: np.ndarray) -> np.ndarray:
     return (X - T_wc[:3, 3]) @ T_wc[:3, :3]
+
+
+def _homography_share(H: np.ndarray, E: np.ndarray, K: np.ndarray, p0: np.ndarray, p1: np.ndarray,
+                      sigma_px: float = 1.0) -> float:
+    """ORB-SLAM's model score ``S_H / (S_H + S_F)``: each model scores, over both images, the
+    chi-square margin of every correspondence it explains (the homography by transfer error,
+    the fundamental matrix ``K^-T E K^-1`` by distance to the epipolar line)."""
+    th_h, th_f = 5.991, 3.841  # chi-square, 2 and 1 degrees of freedom at 95%
+    x0, x1 = np.c_[p0, np.ones(len(p0))], np.c_[p1, np.ones(len(p1))]
+
+    def transfer(M: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        q = a @ M.T
+        return np.sum((q[:, :2] / q[:, 2:3] - b[:, :2]) ** 2, axis=1) / sigma_px ** 2
+
+    def epipolar(M: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        line = a @ M.T
+        return (np.sum(line * b, axis=1) ** 2 / np.sum(line[:, :2] ** 2, axis=1)) / sigma_px ** 2
+
+    def score(chi2: np.ndarray, th: float) -> float:
+        return float(np.sum(np.where(chi2 < th, th_h - chi2, 0.0)))
+
+    Ki = np.linalg.inv(K)
+    F = Ki.T @ E @ Ki
+    s_h = score(transfer(H, x0, x1), th_h) + score(transfer(np.linalg.inv(H), x1, x0), th_h)
+    s_f = score(epipolar(F, x0, x1), th_f) + score(epipolar(F.T, x1, x0), th_f)
+    return s_h / max(s_h + s_f, 1e-12)
 
 
 def _inverse(T: np.ndarray) -> np.ndarray:
@@ -447,17 +477,24 @@ class Odometry:
         return OdometryResult(self._T.copy(), ROTATION, self._current, inliers, outliers)
 
     def _two_view(self, t_s: float, T_ref: np.ndarray, common: np.ndarray, p0: np.ndarray, p1: np.ndarray):
-        """Essential matrix, relative pose and triangulated landmarks; None if not well posed."""
+        """Essential matrix (or, for a scene that is mostly one plane, a homography: ORB-SLAM's
+        model selection), relative pose and triangulated landmarks; None if not well posed."""
         c = self.config
         E, mask = cv2.findEssentialMat(p0, p1, self.K, method=cv2.RANSAC, prob=0.999, threshold=c.ransac_px)
         if E is None or E.shape != (3, 3):
             return None
-        _, R, t, mask = cv2.recoverPose(E, p0, p1, self.K, mask=mask)
-        inl = mask.reshape(-1) > 0
+        H, h_mask = cv2.findHomography(p0, p1, cv2.RANSAC, c.ransac_px)
+        motion = None
+        if H is not None and _homography_share(H, E, self.K, p0, p1) > c.homography_share:
+            motion = self._homography_motion(H, h_mask.reshape(-1) > 0, T_ref, p0, p1)
+        if motion is None:
+            _, R, t, mask = cv2.recoverPose(E, p0, p1, self.K, mask=mask)
+            motion = R, t.reshape(3), mask.reshape(-1) > 0
+        R, t, inl = motion
         if inl.sum() < c.init_min_inliers:
             return None
         T_10 = np.eye(4)
-        T_10[:3, :3], T_10[:3, 3] = R, t.reshape(3)
+        T_10[:3, :3], T_10[:3, 3] = R, t
         T_cur = T_ref @ _inverse(T_10)
         X, ang = triangulate(T_ref, T_cur, _bearings(p0, self.K), _bearings(p1, self.K))
         z0, z1 = _in_camera(T_ref, X)[:, 2], _in_camera(T_cur, X)[:, 2]
@@ -471,6 +508,28 @@ class Odometry:
         for j, x in zip(common[good], X[good]):
             self.landmarks[int(j)] = x
         return T_cur, inl
+
+    def _homography_motion(self, H: np.ndarray, ransac: np.ndarray, T_ref: np.ndarray, p0: np.ndarray,
+                           p1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(R_10, unit t_10, inliers)`` of the homography's decomposition that puts most of its
+        RANSAC inliers in front of both cameras; None when none does, or when another comes close
+        (an ambiguous decomposition: ORB-SLAM asks for 4/3 the runner-up's points)."""
+        found = []
+        _, Rs, ts, _ = cv2.decomposeHomographyMat(H, self.K)
+        for R, t in zip(Rs, ts):
+            t = t.reshape(3)
+            if np.linalg.norm(t) < 1e-9:
+                continue
+            t = t / np.linalg.norm(t)
+            T_10 = np.eye(4)
+            T_10[:3, :3], T_10[:3, 3] = R, t
+            T_cur = T_ref @ _inverse(T_10)
+            X, _ = triangulate(T_ref, T_cur, _bearings(p0, self.K), _bearings(p1, self.K))
+            found.append((R, t, ransac & (_in_camera(T_ref, X)[:, 2] > 0) & (_in_camera(T_cur, X)[:, 2] > 0)))
+        found.sort(key=lambda m: -int(m[2].sum()))
+        if not found or (len(found) > 1 and found[1][2].sum() >= 0.75 * found[0][2].sum()):
+            return None
+        return found[0]
 
     # --- tracking -------------------------------------------------------------------------
 

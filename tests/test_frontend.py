@@ -349,6 +349,53 @@ def test_after_a_lost_track_the_pose_moves_on_while_the_map_starts_again():
             check_accuracy(err < 0.35 * moved, f"window {k}: {err:.3f} m off after {moved:.3f} m")
 
 
+def two_views(X: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels (0.3 px noise) of the points of ``X`` that both poses see."""
+    rng = np.random.default_rng(1)
+    ia, pa = fs.tracks(T_a, X, K, W, H, rng)
+    ib, pb = fs.tracks(T_b, X, K, W, H, rng)
+    _, a, b = np.intersect1d(ia, ib, return_indices=True)
+    return pa[a], pb[b]
+
+
+def test_the_homography_is_chosen_for_a_floor_and_never_for_a_cloud_of_points():
+    """ORB-SLAM's model selection at initialisation: on a floor seen from a camera pitched down
+    the homography's score share is over ``homography_share``, on points spread in depth under
+    it. A homography whose decomposition leaves two motions close is not used (the essential
+    matrix then initialises, as the odometry does on the floor); seen from straight above, the
+    floor's decomposition is unambiguous and gives the motion."""
+    import cv2
+
+    from event3r_stream.mapping.odometry import _homography_share
+
+    rng = np.random.default_rng(3)
+    floor = np.c_[rng.uniform(-3, 3, 600), np.full(600, 1.5), rng.uniform(1.0, 6.0, 600)]
+    T = fs.smooth_trajectory(N, span=1.0)
+    down = np.eye(4)
+    down[:3, :3] = so3_exp(np.array([-np.radians(35.0), 0.0, 0.0]))
+    share = OdometryConfig().homography_share
+    for X, pitched, planar in ((floor, down, True), (fs.cloud(400, seed=3), np.eye(4), False)):
+        for k in (4, 8, 12):
+            p0, p1 = two_views(X, T[0] @ pitched, T[k] @ pitched)
+            E, _ = cv2.findEssentialMat(p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+            Hm, mask = cv2.findHomography(p0, p1, cv2.RANSAC, 1.0)
+            got = _homography_share(Hm, E[:3], K, p0, p1)
+            assert (got > share) == planar, (planar, k, got)
+            if planar:  # the floor's two decompositions both put it in front: ambiguous
+                assert Odometry(K)._homography_motion(Hm, mask.reshape(-1) > 0, np.eye(4), p0, p1) is None
+    results, odo = run_odometry([Tk @ down for Tk in T], floor, seed=3)
+    assert odo.initialized and odo.counts[LOST] == 0
+    # looking straight down at it the decomposition is not ambiguous, and it is the motion
+    floor = np.c_[rng.uniform(-3, 3, 3000), np.full(3000, 1.5), rng.uniform(-1.0, 6.0, 3000)]
+    down[:3, :3] = so3_exp(np.array([-np.radians(80.0), 0.0, 0.0]))
+    p0, p1 = two_views(floor, T[0] @ down, T[8] @ down)
+    Hm, mask = cv2.findHomography(p0, p1, cv2.RANSAC, 1.0)
+    R, t, inliers = Odometry(K)._homography_motion(Hm, mask.reshape(-1) > 0, np.eye(4), p0, p1)
+    truth = np.linalg.inv(T[8] @ down) @ (T[0] @ down)
+    assert fs.rotation_deg(R, truth[:3, :3]) < 0.5 and inliers.sum() > 0.9 * len(p0)
+    assert np.degrees(np.arccos(t @ truth[:3, 3] / np.linalg.norm(truth[:3, 3]))) < 2.0
+
+
 def test_tracker_follows_the_moving_pattern_with_stable_ids():
     """On the event frames of the room scene, corners are tracked from window to window: a track
     keeps its id and stays on the scene point it started on (within 1-2 pixels over 15
