@@ -10,12 +10,11 @@ stream's server gone). dv-processing is optional (the ``camera`` extra) and impo
 
 from __future__ import annotations
 
-import collections
 import re
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -23,6 +22,7 @@ from ..camera import Camera
 from ..errors import InputError, first_line
 from ..events import Events
 from ..imu import ImuSamples
+from .event_queue import EventQueue
 
 POLL_S = 0.002
 G = 9.81007  # m/s^2 per g, dv-processing's constant (its IMU.getAccelerations)
@@ -98,7 +98,7 @@ def dv_calibration(path: str | Path, camera_name: str, sensor_size: tuple[int, i
                   np.array((dist + [0.0] * 5)[:5]), model)
 
 
-class DvSource:
+class DvSource(EventQueue):
     """Events (and IMU samples) of a dv-processing reader, polled on a thread.
 
     The interface of :class:`~event3r_stream.io.transport.EventSubscriber` (``key``, ``get``,
@@ -112,13 +112,10 @@ class DvSource:
         w, h = reader.getEventResolution()
         self.sensor_size = (int(w), int(h))
         self.has_imu = bool(reader.isImuStreamAvailable())
-        self.ended = threading.Event()
-        self.received = self.events = self.malformed = self.overflow = self.imu_samples = 0
+        super().__init__(max_packets)
+        self.received = self.events = self.malformed = self.imu_samples = 0
         self.last_error: str | None = None
-        self._max = max_packets
-        self._queue: collections.deque[Events] = collections.deque()
         self._imu: list[ImuSamples] = []
-        self._cv = threading.Condition()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._poll, name="dv-source", daemon=True)
         self._thread.start()
@@ -155,10 +152,7 @@ class DvSource:
         with self._cv:
             self.received += 1
             self.events += len(ev)
-            if len(self._queue) >= self._max:
-                self._queue.popleft()
-                self.overflow += 1
-            self._queue.append(ev)
+            self._put(ev)
             self._cv.notify_all()
 
     def _add_imu(self, batch: list) -> None:
@@ -173,24 +167,6 @@ class DvSource:
         with self._cv:
             self._imu.append(samples)
             self.imu_samples += len(samples)
-
-    def get(self, timeout: float | None = None) -> Events | None:
-        """The next batch's events, or None if none arrives within ``timeout`` seconds."""
-        with self._cv:
-            if not self._cv.wait_for(lambda: self._queue or self.ended.is_set(), timeout) or not self._queue:
-                return None
-            return self._queue.popleft()
-
-    def __iter__(self) -> Iterator[Events]:
-        """Batches until the reader has stopped and the queue is empty."""
-        while True:
-            events = self.get(0.1)
-            if events is not None:
-                yield events
-            elif self.ended.is_set():
-                with self._cv:
-                    if not self._queue:
-                        return
 
     def until(self, t_us: int) -> ImuSamples:
         """The IMU samples received with ``t < t_us`` not handed out before."""

@@ -30,7 +30,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 import zenoh
@@ -38,6 +38,7 @@ import zenoh
 from ..errors import InputError
 from ..events import Events
 from . import wire
+from .event_queue import EventQueue
 
 if TYPE_CHECKING:
     from .ros2 import Ros2Publisher
@@ -511,7 +512,7 @@ class EventPublisher:
         self._pub.undeclare()
 
 
-class EventSubscriber:
+class EventSubscriber(EventQueue):
     """Receives event packets; malformed packets are counted and skipped, never raised.
 
     Valid packets wait in a queue of at most ``max_packets`` (the oldest is dropped when full,
@@ -522,15 +523,12 @@ class EventSubscriber:
     def __init__(
         self, session: zenoh.Session, run: str = DEFAULT_RUN, *, key: str | None = None, max_packets: int = 1024
     ):
+        super().__init__(max_packets)
         self.key = key or Keys(run).events
-        self.received = self.malformed = self.lost = self.overflow = self.events = 0
+        self.received = self.malformed = self.lost = self.events = 0
         self.last_error: str | None = None
         self.sensor_size: tuple[int, int] | None = None
-        self.ended = threading.Event()
         self._next_seq: int | None = None
-        self._queue: collections.deque[Events] = collections.deque()
-        self._max = max_packets
-        self._cv = threading.Condition()
         self._sub = session.declare_subscriber(self.key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -552,29 +550,10 @@ class EventSubscriber:
             self._next_seq = packet.seq + 1  # a lower seq means the publisher restarted
             self.sensor_size = packet.events.sensor_size
             if len(packet.events):
-                if len(self._queue) >= self._max:
-                    self._queue.popleft()
-                    self.overflow += 1
-                self._queue.append(packet.events)
+                self._put(packet.events)
             if packet.end_of_stream:
                 self.ended.set()
             self._cv.notify_all()
-
-    def get(self, timeout: float | None = None) -> Events | None:
-        """The next packet's events, or None if none arrives within ``timeout`` seconds."""
-        with self._cv:
-            if not self._cv.wait_for(lambda: self._queue, timeout):
-                return None
-            return self._queue.popleft()
-
-    def __iter__(self) -> Iterator[Events]:
-        """Packets until the end-of-stream packet has arrived and the queue is empty."""
-        while True:
-            events = self.get(0.1)
-            if events is not None:
-                yield events
-            elif self.ended.is_set():
-                return
 
     def stats(self) -> dict[str, int]:
         with self._cv:
