@@ -200,6 +200,14 @@ def _homography_share(H: np.ndarray, E: np.ndarray, K: np.ndarray, p0: np.ndarra
     return s_h / max(s_h + s_f, 1e-12)
 
 
+def _moved(T_ref: np.ndarray, R_10: np.ndarray, t_10: np.ndarray) -> np.ndarray:
+    """``T_wc`` of a camera at ``(R_10, t_10)`` from the reference camera ``T_ref`` (points map
+    ``X_1 = R_10 X_0 + t_10``)."""
+    T_10 = np.eye(4)
+    T_10[:3, :3], T_10[:3, 3] = R_10, t_10
+    return T_ref @ _inverse(T_10)
+
+
 def _inverse(T: np.ndarray) -> np.ndarray:
     out = np.eye(4)
     out[:3, :3] = T[:3, :3].T
@@ -230,7 +238,8 @@ class Odometry:
         self._t: float | None = None
         self._ref: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None  # t, T_wc, ids, uv
         self._rays: dict[int, np.ndarray] = {}  # before initialisation: track id -> world bearing
-        self._first: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}  # live track id -> (t, T_wc, uv) where first tracked
+        self._first: dict[int, tuple[float, np.ndarray]] = {}  # live track id -> (t, uv) where first tracked
+        self._first_poses: dict[float, np.ndarray] = {}  # t -> T_wc of the windows in _first
         self._scale_hint: float | None = None  # median landmark depth to re-initialise with
         self._carry: tuple[float, np.ndarray, np.ndarray] | None = None  # after LOST: (t, position, velocity)
         self._current = -1
@@ -396,8 +405,7 @@ class Odometry:
             for j, X in store.items():
                 store[j] = G.s * (G.R @ X)
         self._rays = {j: G.R @ f for j, f in self._rays.items()}
-        mapped: dict[int, np.ndarray] = {}  # tracks share their window's pose: map each once
-        self._first = {j: (t, mapped.setdefault(id(T), pose(T)), p) for j, (t, T, p) in self._first.items()}
+        self._first_poses = {t: pose(T) for t, T in self._first_poses.items()}
         self._T, self._prev_T = pose(self._T), pose(self._prev_T)
         if self._ref is not None:
             t, T, ids, uv = self._ref
@@ -487,15 +495,13 @@ class Odometry:
         motion = None
         if H is not None and _homography_share(H, E, self.K, p0, p1) > c.homography_share:
             motion = self._homography_motion(H, h_mask.reshape(-1) > 0, T_ref, p0, p1)
-        if motion is None:
+        if motion is None or motion[2].sum() < c.init_min_inliers:  # else the essential matrix, as without one
             _, R, t, mask = cv2.recoverPose(E, p0, p1, self.K, mask=mask)
             motion = R, t.reshape(3), mask.reshape(-1) > 0
         R, t, inl = motion
         if inl.sum() < c.init_min_inliers:
             return None
-        T_10 = np.eye(4)
-        T_10[:3, :3], T_10[:3, 3] = R, t
-        T_cur = T_ref @ _inverse(T_10)
+        T_cur = _moved(T_ref, R, t)
         X, ang = triangulate(T_ref, T_cur, _bearings(p0, self.K), _bearings(p1, self.K))
         z0, z1 = _in_camera(T_ref, X)[:, 2], _in_camera(T_cur, X)[:, 2]
         good = inl & (z0 > 0) & (z1 > 0) & (ang > np.radians(c.min_angle_deg) * 0.5)
@@ -521,9 +527,7 @@ class Odometry:
             if np.linalg.norm(t) < 1e-9:
                 continue
             t = t / np.linalg.norm(t)
-            T_10 = np.eye(4)
-            T_10[:3, :3], T_10[:3, 3] = R, t
-            T_cur = T_ref @ _inverse(T_10)
+            T_cur = _moved(T_ref, R, t)
             X, _ = triangulate(T_ref, T_cur, _bearings(p0, self.K), _bearings(p1, self.K))
             found.append((R, t, ransac & (_in_camera(T_ref, X)[:, 2] > 0) & (_in_camera(T_cur, X)[:, 2] > 0)))
         found.sort(key=lambda m: -int(m[2].sum()))
@@ -601,7 +605,9 @@ class Odometry:
         """Keep each live track's first tracked pose and pixel: a track born between keyframes is
         triangulated from there (a wider baseline than the next keyframe pair gives)."""
         first = self._first
-        self._first = {j: first.get(j) or (t_s, T_wc, p) for j, p in zip(ids.tolist(), uv)}
+        self._first = {j: first.get(j) or (t_s, p) for j, p in zip(ids.tolist(), uv)}
+        poses = {**self._first_poses, t_s: T_wc}
+        self._first_poses = {t: poses[t] for t in {t for t, _ in self._first.values()}}
 
     def _lost(self, t_s: float, ids: np.ndarray, uv: np.ndarray) -> OdometryResult:
         """PnP failed: re-initialise from the predicted pose, keeping the scale of the map (and,
@@ -617,7 +623,7 @@ class Odometry:
         self._advance(t_s, T)
         self._ref = (t_s, T.copy(), ids, uv)
         self._rays = {}
-        self._first = {}
+        self._first, self._first_poses = {}, {}
         self._map_start = max(self.keyframes, default=-1) + 1
         self._tracked = []
         self.counts[LOST] += 1
@@ -643,7 +649,8 @@ class Odometry:
 
     def _snapshot(self, previous: int, n: int) -> "_Snapshot":
         """What :meth:`_restore` puts back after keyframe ``n``'s triangulation and adjustment."""
-        states = {j: (kf.T_wc.copy(), kf.velocity, kf.bias) for j in self._window(n) for kf in [self.keyframes[j]]}
+        kfs = [self.keyframes[j] for j in self._window(n)]
+        states = {kf.id: (kf.T_wc.copy(), kf.velocity, kf.bias) for kf in kfs}
         return _Snapshot(previous, self._median_depth(previous), states, dict(self.landmarks))
 
     def _scale_jumped(self, before: "_Snapshot") -> bool:
@@ -680,36 +687,30 @@ class Odometry:
             common, ia, ib = np.intersect1d(old.ids, new.ids[fresh], return_indices=True)
             if len(common):
                 ib = np.flatnonzero(fresh)[ib]
-                fresh[ib[self._add_landmarks(common, [old.T_wc] * len(ia), old.uv[ia], new.T_wc, new.uv[ib],
-                                             c.min_angle_deg)]] = False
-        first = [(i, *self._first[int(j)]) for i, j in zip(np.flatnonzero(fresh), new.ids[fresh]) if int(j) in self._first]
-        first = [(i, T, p) for i, t, T, p in first if t < new.t_s]
-        if first:
-            ib = np.array([i for i, _, _ in first])
-            self._add_landmarks(new.ids[ib], [T for _, T, _ in first], np.array([p for _, _, p in first]), new.T_wc,
-                                new.uv[ib], c.first_seen_angle_deg)
+                fresh[ib[self._add_landmarks(common, old.T_wc, old.uv[ia], new, ib, c.min_angle_deg)]] = False
+        by_window: dict[float, list[int]] = {}  # the rest, by the window where each was first tracked
+        for i in np.flatnonzero(fresh):
+            seen = self._first.get(int(new.ids[i]))
+            if seen is not None and seen[0] < new.t_s:
+                by_window.setdefault(seen[0], []).append(int(i))
+        for t, rows in by_window.items():
+            uv_a = np.array([self._first[int(new.ids[i])][1] for i in rows])
+            self._add_landmarks(new.ids[rows], self._first_poses[t], uv_a, new, np.array(rows), c.first_seen_angle_deg)
 
-    def _add_landmarks(self, ids: np.ndarray, T_a: list[np.ndarray], uv_a: np.ndarray, T_b: np.ndarray,
-                       uv_b: np.ndarray, min_angle_deg: float) -> np.ndarray:
-        """Triangulate tracks seen at ``uv_a`` from poses ``T_a`` (one per track) and at ``uv_b``
-        from ``T_b``; keep those in front of both, at enough angle and reprojecting well. Returns
-        the mask of those kept."""
+    def _add_landmarks(self, ids: np.ndarray, T_a: np.ndarray, uv_a: np.ndarray, new: OdoKeyframe, rows: np.ndarray,
+                       min_angle_deg: float) -> np.ndarray:
+        """Triangulate tracks ``ids`` seen at ``uv_a`` from pose ``T_a`` and at rows ``rows`` of
+        keyframe ``new``; keep those in front of both, at ``min_angle_deg`` at least and
+        reprojecting well. Returns the mask of those kept."""
         c = self.config
-        good = np.zeros(len(ids), bool)
-        groups: dict[int, list[int]] = {}
-        for i, T in enumerate(T_a):
-            groups.setdefault(id(T), []).append(i)
-        for rows in groups.values():
-            rows = np.array(rows)
-            Ta = T_a[rows[0]]
-            X, ang = triangulate(Ta, T_b, _bearings(uv_a[rows], self.K), _bearings(uv_b[rows], self.K))
-            Xa, Xb = _in_camera(Ta, X), _in_camera(T_b, X)
-            err = np.maximum(np.linalg.norm(_project(Xa, self.K) - uv_a[rows], axis=1),
-                             np.linalg.norm(_project(Xb, self.K) - uv_b[rows], axis=1))
-            ok = (Xa[:, 2] > 0) & (Xb[:, 2] > 0) & (ang > np.radians(min_angle_deg)) & (err < c.max_reprojection_px)
-            for j, x in zip(ids[rows][ok], X[ok]):
-                self.landmarks[int(j)] = x
-            good[rows[ok]] = True
+        uv_b = new.uv[rows]
+        X, ang = triangulate(T_a, new.T_wc, _bearings(uv_a, self.K), _bearings(uv_b, self.K))
+        Xa, Xb = _in_camera(T_a, X), _in_camera(new.T_wc, X)
+        err = np.maximum(np.linalg.norm(_project(Xa, self.K) - uv_a, axis=1),
+                         np.linalg.norm(_project(Xb, self.K) - uv_b, axis=1))
+        good = (Xa[:, 2] > 0) & (Xb[:, 2] > 0) & (ang > np.radians(min_angle_deg)) & (err < c.max_reprojection_px)
+        for j, x in zip(ids[good], X[good]):
+            self.landmarks[int(j)] = x
         return good
 
     def _local_bundle(self, n: int, chain: list[int] | None = None, first_bias_prior: bool = False) -> list[int]:
