@@ -10,7 +10,9 @@ whether the window became a keyframe. No trained weight is involved.
   window gets a rotation and no translation (``ROTATION``), fitted against the world rays of
   every track seen so far (landmarks at infinity), so that it does not drift as the reference
   moves on (when too few of its tracks remain). Once there is parallax, a 5-point RANSAC
-  essential matrix gives the relative pose (or the homography, where it has over
+  essential matrix (from the reference, else from one of the last ``init_candidates`` windows:
+  on a fast camera the reference may keep too few tracks by the time the parallax comes) gives
+  the relative pose (or the homography, where it has over
   ``homography_share`` of the two models' scores, as ORB-SLAM selects them, and its
   decomposition is not ambiguous: a scene that is mostly one plane) and the inliers are
   triangulated; the map's scale is set so that the reference's median landmark depth is
@@ -69,6 +71,7 @@ class OdometryConfig:
     min_tracks: int = 15  # fewer live tracks: the window keeps the last pose (HELD)
     init_parallax_px: float = 1.5  # median parallax left by the best rotation to try initialising
     init_min_inliers: int = 40
+    init_candidates: int = 3  # recent windows besides the reference to try the two-view initialisation from
     depth_scale: float = 1.0  # the reference's median landmark depth at initialisation (world units)
     ransac_px: float = 1.0  # essential-matrix RANSAC threshold (pixels)
     homography_share: float = 0.45  # initialise from the homography when its score share is over this (ORB-SLAM3)
@@ -84,6 +87,19 @@ class OdometryConfig:
     window: int = 6  # keyframes in the local bundle adjustment
     max_scale_jump: float = 2.0  # a new keyframe's adjustment that scales the map by more is undone
     bundle: BundleConfig = field(default_factory=BundleConfig)
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """A window's tracks and pose, kept while the odometry waits to initialise from it."""
+
+    t_s: float
+    T_wc: np.ndarray
+    ids: np.ndarray
+    uv: np.ndarray
+
+    def moved(self, T_wc: np.ndarray) -> "_Frame":
+        return _Frame(self.t_s, T_wc, self.ids, self.uv)
 
 
 @dataclass(frozen=True)
@@ -236,7 +252,8 @@ class Odometry:
         self._prev_T = self._T.copy()
         self._prev_t: float | None = None
         self._t: float | None = None
-        self._ref: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None  # t, T_wc, ids, uv
+        self._ref: _Frame | None = None  # the initialisation's reference (rotation is fitted against it)
+        self._recent: list[_Frame] = []  # the windows since the reference, newest last (init_candidates)
         self._rays: dict[int, np.ndarray] = {}  # before initialisation: track id -> world bearing
         self._first: dict[int, tuple[float, np.ndarray]] = {}  # live track id -> (t, uv) where first tracked
         self._first_poses: dict[float, np.ndarray] = {}  # t -> T_wc of the windows in _first
@@ -408,8 +425,8 @@ class Odometry:
         self._first_poses = {t: pose(T) for t, T in self._first_poses.items()}
         self._T, self._prev_T = pose(self._T), pose(self._prev_T)
         if self._ref is not None:
-            t, T, ids, uv = self._ref
-            self._ref = (t, pose(T), ids, uv)
+            self._ref = self._ref.moved(pose(self._ref.T_wc))
+        self._recent = [f.moved(pose(f.T_wc)) for f in self._recent]
         if self._scale_hint is not None:
             self._scale_hint *= G.s
 
@@ -418,33 +435,39 @@ class Odometry:
     def _initialise(self, t_s: float, ids: np.ndarray, uv: np.ndarray) -> OdometryResult:
         c = self.config
         if self._ref is None:
-            self._ref = (t_s, self._T.copy(), ids, uv)
+            self._start_reference(_Frame(t_s, self._T.copy(), ids, uv))
             self._advance(t_s, self._T)
             self.counts[INIT] += 1
             return OdometryResult(self._T.copy(), INIT, self._current, len(ids), np.zeros(0, np.int64))
-        t_ref, T_ref, ids_ref, uv_ref = self._ref
-        common, ia, ib = np.intersect1d(ids_ref, ids, return_indices=True)
+        ref = self._ref
+        common, ia, ib = np.intersect1d(ref.ids, ids, return_indices=True)
         if len(common) < c.min_tracks:  # the reference is lost from view: start again from here
-            self._ref = (t_s, self._T.copy(), ids, uv)
+            self._start_reference(_Frame(t_s, self._T.copy(), ids, uv))
             return self._rotation_result(t_s, self._T, len(common), np.zeros(0, np.int64), ids, uv)
-        p0, p1 = uv_ref[ia], uv[ib]
-        f0, f1 = _bearings(p0, self.K), _bearings(p1, self.K)
+        f0, f1 = _bearings(ref.uv[ia], self.K), _bearings(uv[ib], self.K)
         R_10, rot_in = rotation_between(f0, f1)
-        parallax = np.linalg.norm(_project(f0 @ R_10.T, self.K) - p1, axis=1)
+        parallax = np.linalg.norm(_project(f0 @ R_10.T, self.K) - uv[ib], axis=1)
         outliers = common[~rot_in & (parallax > 5 * max(np.median(parallax), 1.0))]
-        T_rot = T_ref.copy()
-        T_rot[:3, :3] = self._ray_rotation(ids, uv, T_ref[:3, :3] @ R_10.T)
-        if float(np.median(parallax)) < c.init_parallax_px:
-            return self._rotation_result(t_s, T_rot, int(rot_in.sum()), outliers, ids, uv)
-        made = self._two_view(t_s, T_ref, common, p0, p1)
-        if made is None or made[1].sum() < 1.5 * rot_in.sum():  # the rotation explains as much: no baseline yet
-            return self._rotation_result(t_s, T_rot, int(rot_in.sum()), outliers, ids, uv)
-        T_cur, inl = made
+        T_rot = ref.T_wc.copy()
+        T_rot[:3, :3] = self._ray_rotation(ids, uv, ref.T_wc[:3, :3] @ R_10.T)
+        made = None
+        if float(np.median(parallax)) >= c.init_parallax_px:
+            for frame in (ref, *self._recent):  # the widest baseline first
+                made = self._two_view(t_s, frame, ids, uv)
+                if made is not None:
+                    break
+        if made is None:
+            result = self._rotation_result(t_s, T_rot, int(rot_in.sum()), outliers, ids, uv)
+            if c.init_candidates:
+                self._recent = [*self._recent, _Frame(t_s, self._T.copy(), ids, uv)][-c.init_candidates:]
+            return result
+        frame, T_cur, inl, common, landmarks = made
+        self.landmarks.update(landmarks)
         self._advance(t_s, T_cur)
-        self._ref = None
+        self._ref, self._recent = None, []
         self._rays = {}
         self._carry = None
-        kf0 = self._add_keyframe(t_ref, T_ref, ids_ref, uv_ref)
+        kf0 = self._add_keyframe(frame.t_s, frame.T_wc, frame.ids, frame.uv)
         kf1 = self._add_keyframe(t_s, T_cur, ids, uv)
         moved = self._local_bundle(kf1)
         self.keyframes[kf1].landmarks_seen = self._seen_landmarks(kf1)
@@ -452,6 +475,9 @@ class Odometry:
         self.counts[KEYFRAME] += 1
         return OdometryResult(self._T.copy(), KEYFRAME, kf1, int(inl.sum()), common[~inl], new_keyframe=kf1,
                               moved=tuple(k for k in moved if k != kf1) + (kf0,))
+
+    def _start_reference(self, frame: "_Frame") -> None:
+        self._ref, self._recent = frame, []
 
     def _ray_rotation(self, ids: np.ndarray, uv: np.ndarray, fallback: np.ndarray) -> np.ndarray:
         """``R_wc`` that maps the tracks' bearings onto their world rays (landmarks at infinity):
@@ -484,10 +510,17 @@ class Odometry:
         self.counts[ROTATION] += 1
         return OdometryResult(self._T.copy(), ROTATION, self._current, inliers, outliers)
 
-    def _two_view(self, t_s: float, T_ref: np.ndarray, common: np.ndarray, p0: np.ndarray, p1: np.ndarray):
-        """Essential matrix (or, for a scene that is mostly one plane, a homography: ORB-SLAM's
-        model selection), relative pose and triangulated landmarks; None if not well posed."""
+    def _two_view(self, t_s: float, frame: "_Frame", ids: np.ndarray, uv: np.ndarray):
+        """The map's start from ``frame`` to this window: essential matrix (or, for a scene that
+        is mostly one plane, a homography: ORB-SLAM's model selection), relative pose and
+        triangulated landmarks, as ``(frame, T_wc, inliers, common ids, landmarks)``; None if not
+        well posed (too few common tracks, too little angle, or a rotation explains as much)."""
         c = self.config
+        common, ia, ib = np.intersect1d(frame.ids, ids, return_indices=True)
+        if len(common) < c.init_min_inliers:
+            return None
+        T_ref, p0, p1 = frame.T_wc, frame.uv[ia], uv[ib]
+        f0, f1 = _bearings(p0, self.K), _bearings(p1, self.K)
         E, mask = cv2.findEssentialMat(p0, p1, self.K, method=cv2.RANSAC, prob=0.999, threshold=c.ransac_px)
         if E is None or E.shape != (3, 3):
             return None
@@ -499,10 +532,10 @@ class Odometry:
             _, R, t, mask = cv2.recoverPose(E, p0, p1, self.K, mask=mask)
             motion = R, t.reshape(3), mask.reshape(-1) > 0
         R, t, inl = motion
-        if inl.sum() < c.init_min_inliers:
-            return None
+        if inl.sum() < c.init_min_inliers or inl.sum() < 1.5 * rotation_between(f0, f1)[1].sum():
+            return None  # (the rotation explains as much: no baseline yet)
         T_cur = _moved(T_ref, R, t)
-        X, ang = triangulate(T_ref, T_cur, _bearings(p0, self.K), _bearings(p1, self.K))
+        X, ang = triangulate(T_ref, T_cur, f0, f1)
         z0, z1 = _in_camera(T_ref, X)[:, 2], _in_camera(T_cur, X)[:, 2]
         good = inl & (z0 > 0) & (z1 > 0) & (ang > np.radians(c.min_angle_deg) * 0.5)
         if good.sum() < c.init_min_inliers // 2 or np.median(ang[inl]) < np.radians(c.min_angle_deg):
@@ -511,9 +544,7 @@ class Odometry:
         # scale the new map about the reference camera
         T_cur[:3, 3] = T_ref[:3, 3] + scale * (T_cur[:3, 3] - T_ref[:3, 3])
         X = T_ref[:3, 3] + scale * (X - T_ref[:3, 3])
-        for j, x in zip(common[good], X[good]):
-            self.landmarks[int(j)] = x
-        return T_cur, inl
+        return frame, T_cur, inl, common, {int(j): x for j, x in zip(common[good], X[good])}
 
     def _homography_motion(self, H: np.ndarray, ransac: np.ndarray, T_ref: np.ndarray, p0: np.ndarray,
                            p1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -621,7 +652,7 @@ class Odometry:
         self._scale_hint = float(np.median(depths)) if depths else self._scale_hint
         self._retire_landmarks()
         self._advance(t_s, T)
-        self._ref = (t_s, T.copy(), ids, uv)
+        self._start_reference(_Frame(t_s, T.copy(), ids, uv))
         self._rays = {}
         self._first, self._first_poses = {}, {}
         self._map_start = max(self.keyframes, default=-1) + 1

@@ -349,6 +349,39 @@ def test_after_a_lost_track_the_pose_moves_on_while_the_map_starts_again():
             check_accuracy(err < 0.35 * moved, f"window {k}: {err:.3f} m off after {moved:.3f} m")
 
 
+def test_initialisation_tries_recent_windows_when_the_reference_loses_its_tracks():
+    """Tracks that die fast (40% of them each window, as on a fast camera) and a camera that
+    turns in place before it moves: when the parallax comes, the reference shares too few tracks
+    to start a map from (yet enough to be kept). The two-view start is then tried from the
+    recent windows too (``init_candidates``): the map starts at once, where from the reference
+    alone it waits for the reference to be given up, and with the true motion."""
+    X = fs.cloud(600, seed=4)
+    turn = [fs.pose(np.zeros(3), yaw=np.radians(0.5 * k)) for k in range(6)]
+    move = [fs.pose([0.075 * k, 0.0, 0.02 * k], yaw=np.radians(3.0)) for k in range(1, N - 5)]
+    T = np.stack(turn + move)
+    rng = np.random.default_rng(104)
+    alive = np.arange(len(X))  # each point's current track id (a new one when its track dies)
+    windows = []
+    for k in range(N):
+        dies = rng.random(len(X)) < 0.4
+        alive[dies] = len(X) * (k + 1) + np.flatnonzero(dies)
+        ids, uv = fs.tracks(T[k], X, K, W, H, rng, noise_px=0.3)
+        windows.append((alive[ids], uv))
+    first = {}
+    for candidates in (0, 3):
+        odo = Odometry(K, OdometryConfig(init_candidates=candidates))
+        results = [odo.step(DT * k, *windows[k]) for k in range(N)]
+        first[candidates] = first_keyframe([r.status for r in results])
+    assert first[3] <= 8 and first[3] + 2 <= first[0], first
+    assert odo.counts[LOST] == 0
+    a, b = sorted(odo.keyframes)[:2]  # the map's start: its motion is the truth's
+    ka, kb = (int(round(odo.keyframes[k].t_s / DT)) for k in (a, b))
+    assert kb == first[3] and ka < kb
+    rel, truth = (np.linalg.inv(P[ka]) @ P[kb] for P in (poses_of(results), T))
+    cos = rel[:3, 3] @ truth[:3, 3] / np.linalg.norm(rel[:3, 3]) / np.linalg.norm(truth[:3, 3])
+    assert cos > np.cos(np.radians(5.0)) and fs.rotation_deg(rel[:3, :3], truth[:3, :3]) < 0.3
+
+
 def two_views(X: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The pixels (0.3 px noise) of the points of ``X`` that both poses see."""
     rng = np.random.default_rng(1)
