@@ -12,6 +12,9 @@ time (z-depth on the raw sensor grid, resampled onto the undistorted grid), back
 the ground-truth angular velocity over each window (the stand-in for a gyro or the current
 motion estimate).
 
+Beside them, the pipeline's own frames (``GeometricSource.frame``: counts, a sparse window with
+the previous window's events too, so that at gap 1 the two frames share events).
+
 Reported per sequence and configuration and gap: corners per pair, tracks surviving the FB
 check, median endpoint error (px), share within 1 px, and good tracks (within 1 px) per pair.
 
@@ -33,6 +36,7 @@ import numpy as np  # noqa: E402
 
 from event3r_stream import poses  # noqa: E402
 from event3r_stream.eventframe import EventFrames, angular_velocity  # noqa: E402
+from event3r_stream.frontend.geometric import GeometricSource  # noqa: E402
 from event3r_stream.io import open_recording  # noqa: E402
 from event3r_stream.windowing import Windower  # noqa: E402
 
@@ -55,6 +59,10 @@ CONFIGS: dict[str, dict] = {
     "compensated s1": dict(kind="compensated", sigma=1.0),
     "compensated s2": dict(kind="compensated", sigma=2.0),
 }
+# the pipeline's own frames (GeometricSource.frame): counts, and a sparse window takes the previous
+# window's events too, so that consecutive frames share events
+PIPELINE = "pipeline frame (count s0.5, borrows)"
+NAMES = (*CONFIGS, PIPELINE)
 GAPS = (1, 2)
 CORNERS = dict(maxCorners=400, qualityLevel=0.01, minDistance=5)
 LK = dict(winSize=(21, 21), maxLevel=2,  # 3 pyramid levels
@@ -144,6 +152,7 @@ def load_windows(path: Path, seconds: float) -> tuple[list[Window], np.ndarray, 
     rec = open_recording(path)
     cam, gt = rec.camera, rec.groundtruth
     makers = {name: EventFrames(cam, **cfg) for name, cfg in CONFIGS.items()}
+    source = GeometricSource(cam)
     grid = cam.fit(cam.width, cam.height)  # the sensor's own size: the undistorted grid, same K
     t_first, t_last = rec.time_range()
     t_end = min(t_last + 1, t_first + int(seconds * 1e6))
@@ -158,6 +167,7 @@ def load_windows(path: Path, seconds: float) -> tuple[list[Window], np.ndarray, 
         c0 = time.process_time()
         for name, fr in makers.items():
             win.frames[name] = fr(w.events, w.t0_us, w.dt_us, omega)
+        win.frames[PIPELINE] = source.frame(w)
         cost += time.process_time() - c0
         events += len(w.events)
         out.append(win)
@@ -177,12 +187,12 @@ def main() -> None:
     if args.demo.exists() and (not args.only or "demo" in args.only):
         paths.append(args.demo)
     results: dict[tuple[str, str, int], dict[str, float]] = {}
-    totals = {(name, g): Score() for name in CONFIGS for g in GAPS}
+    totals = {(name, g): Score() for name in NAMES for g in GAPS}
     t_start = time.perf_counter()
     for path in paths:
         seq = path.stem
         wins, K, frame_s, per_window = load_windows(path, args.seconds)
-        for name in CONFIGS:
+        for name in NAMES:
             for g in GAPS:
                 sc = Score()
                 for i in range(len(wins) - g):
@@ -204,7 +214,7 @@ def main() -> None:
         kind = CONFIGS[name]["kind"]
         if kind not in best or totals[(name, 1)].summary()["good"] > totals[(best[kind], 1)].summary()["good"]:
             best[kind] = name
-    main_rows = list(best.values())
+    main_rows = [*best.values(), PIPELINE]
 
     print("\n## Per sequence, each kind in its best configuration\n")
     head = "| sequence | kind |" + "".join(
@@ -224,7 +234,7 @@ def main() -> None:
     print("| configuration |" + "".join(f" gap {g}: tracks | EPE px | <= 1 px | good |" for g in GAPS)
           + " ambiguous depth |")
     print("|" + "---|" * (2 + 4 * len(GAPS)))
-    for name in CONFIGS:
+    for name in NAMES:
         cells = ""
         for g in GAPS:
             r = totals[(name, g)].summary()
