@@ -98,7 +98,7 @@ class _Frame:
     ids: np.ndarray
     uv: np.ndarray
 
-    def moved(self, T_wc: np.ndarray) -> "_Frame":
+    def moved(self, T_wc: np.ndarray) -> _Frame:
         return _Frame(self.t_s, T_wc, self.ids, self.uv)
 
 
@@ -453,7 +453,7 @@ class Odometry:
         made = None
         if float(np.median(parallax)) >= c.init_parallax_px:
             for frame in (ref, *self._recent):  # the widest baseline first
-                made = self._two_view(t_s, frame, ids, uv)
+                made = self._two_view(frame, ids, uv)
                 if made is not None:
                     break
         if made is None:
@@ -476,7 +476,7 @@ class Odometry:
         return OdometryResult(self._T.copy(), KEYFRAME, kf1, int(inl.sum()), common[~inl], new_keyframe=kf1,
                               moved=tuple(k for k in moved if k != kf1) + (kf0,))
 
-    def _start_reference(self, frame: "_Frame") -> None:
+    def _start_reference(self, frame: _Frame) -> None:
         self._ref, self._recent = frame, []
 
     def _ray_rotation(self, ids: np.ndarray, uv: np.ndarray, fallback: np.ndarray) -> np.ndarray:
@@ -510,7 +510,7 @@ class Odometry:
         self.counts[ROTATION] += 1
         return OdometryResult(self._T.copy(), ROTATION, self._current, inliers, outliers)
 
-    def _two_view(self, t_s: float, frame: "_Frame", ids: np.ndarray, uv: np.ndarray):
+    def _two_view(self, frame: _Frame, ids: np.ndarray, uv: np.ndarray):
         """The map's start from ``frame`` to this window: essential matrix (or, for a scene that
         is mostly one plane, a homography: ORB-SLAM's model selection), relative pose and
         triangulated landmarks, as ``(frame, T_wc, inliers, common ids, landmarks)``; None if not
