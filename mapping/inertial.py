@@ -172,17 +172,9 @@ class Inertial:
 
 
 def _ordered_product(rotvecs: np.ndarray) -> np.ndarray:
-    """``Exp(w_0) Exp(w_1) ... Exp(w_n)`` of rotation vectors (N, 3): Rodrigues on the whole
-    batch, then the ordered product pairwise (log2 N batched matrix products)."""
-    theta = np.linalg.norm(rotvecs, axis=1)[:, None, None]
-    W = np.zeros((len(rotvecs), 3, 3))
-    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -rotvecs[:, 2], rotvecs[:, 1], -rotvecs[:, 0]
-    W -= W.transpose(0, 2, 1)
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5, (1 - np.cos(safe)) / safe ** 2)
-    M = np.eye(3) + a * W + b * (W @ W)
+    """``Exp(w_0) Exp(w_1) ... Exp(w_n)`` of rotation vectors (N, 3): one batched ``so3_exp``,
+    then the ordered product pairwise (log2 N batched matrix products)."""
+    M = so3_exp(rotvecs).reshape(-1, 3, 3)
     while len(M) > 1:
         even = len(M) - len(M) % 2
         M = np.concatenate([M[0:even:2] @ M[1:even:2], M[even:]])
@@ -214,10 +206,10 @@ def gyro_bias(inertial: Inertial, times: list[float], R_wc: list[np.ndarray], it
     J = [np.stack([so3_log(R.T @ inertial.rotation(t0, t1, d)) / h for d in np.eye(3) * h], axis=1)
          for R, (t0, t1, _, _) in zip(R0, pairs)]
     visual = [Ri.T @ Rj for _, _, Ri, Rj in pairs]
+    A = -np.concatenate(J)  # d r / d bg to first order
     bg = np.zeros(3)
     for _ in range(iterations):
         r = np.concatenate([so3_log((R @ so3_exp(Jp @ bg)).T @ V) for R, Jp, V in zip(R0, J, visual)])
-        A = -np.concatenate(J)  # d r / d bg to first order
         step = np.linalg.lstsq(A, -r, rcond=None)[0]
         bg = bg + step
         if np.linalg.norm(step) < 1e-6:

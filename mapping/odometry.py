@@ -49,7 +49,7 @@ stated in its own unit: :meth:`relative_sim`, :meth:`keyframe_landmarks`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -97,9 +97,6 @@ class _Frame:
     T_wc: np.ndarray
     ids: np.ndarray
     uv: np.ndarray
-
-    def moved(self, T_wc: np.ndarray) -> _Frame:
-        return _Frame(self.t_s, T_wc, self.ids, self.uv)
 
 
 @dataclass(frozen=True)
@@ -425,8 +422,8 @@ class Odometry:
         self._first_poses = {t: pose(T) for t, T in self._first_poses.items()}
         self._T, self._prev_T = pose(self._T), pose(self._prev_T)
         if self._ref is not None:
-            self._ref = self._ref.moved(pose(self._ref.T_wc))
-        self._recent = [f.moved(pose(f.T_wc)) for f in self._recent]
+            self._ref = replace(self._ref, T_wc=pose(self._ref.T_wc))
+        self._recent = [replace(f, T_wc=pose(f.T_wc)) for f in self._recent]
         if self._scale_hint is not None:
             self._scale_hint *= G.s
 
@@ -527,7 +524,7 @@ class Odometry:
         H, h_mask = cv2.findHomography(p0, p1, cv2.RANSAC, c.ransac_px)
         motion = None
         if H is not None and _homography_share(H, E, self.K, p0, p1) > c.homography_share:
-            motion = self._homography_motion(H, h_mask.reshape(-1) > 0, T_ref, p0, p1)
+            motion = self._homography_motion(H, h_mask.reshape(-1) > 0, T_ref, f0, f1)
         if motion is None or motion[2].sum() < c.init_min_inliers:  # else the essential matrix, as without one
             _, R, t, mask = cv2.recoverPose(E, p0, p1, self.K, mask=mask)
             motion = R, t.reshape(3), mask.reshape(-1) > 0
@@ -546,9 +543,10 @@ class Odometry:
         X = T_ref[:3, 3] + scale * (X - T_ref[:3, 3])
         return frame, T_cur, inl, common, {int(j): x for j, x in zip(common[good], X[good])}
 
-    def _homography_motion(self, H: np.ndarray, ransac: np.ndarray, T_ref: np.ndarray, p0: np.ndarray,
-                           p1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """``(R_10, unit t_10, inliers)`` of the homography's decomposition that puts most of its
+    def _homography_motion(self, H: np.ndarray, ransac: np.ndarray, T_ref: np.ndarray, f0: np.ndarray,
+                           f1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(R_10, unit t_10, inliers)`` of the homography's decomposition (``f0``, ``f1``: the
+        correspondences' bearings in the reference and this window) that puts most of its
         RANSAC inliers in front of both cameras; None when none does, or when another comes close
         (an ambiguous decomposition: ORB-SLAM asks for 4/3 the runner-up's points)."""
         found = []
@@ -559,7 +557,7 @@ class Odometry:
                 continue
             t = t / np.linalg.norm(t)
             T_cur = _moved(T_ref, R, t)
-            X, _ = triangulate(T_ref, T_cur, _bearings(p0, self.K), _bearings(p1, self.K))
+            X, _ = triangulate(T_ref, T_cur, f0, f1)
             found.append((R, t, ransac & (_in_camera(T_ref, X)[:, 2] > 0) & (_in_camera(T_cur, X)[:, 2] > 0)))
         found.sort(key=lambda m: -int(m[2].sum()))
         if not found or (len(found) > 1 and found[1][2].sum() >= 0.75 * found[0][2].sum()):

@@ -415,7 +415,7 @@ def test_the_homography_is_chosen_for_a_floor_and_never_for_a_cloud_of_points():
             got = _homography_share(Hm, E[:3], K, p0, p1)
             assert (got > share) == planar, (planar, k, got)
             if planar:  # the floor's two decompositions both put it in front: ambiguous
-                assert Odometry(K)._homography_motion(Hm, mask.reshape(-1) > 0, np.eye(4), p0, p1) is None
+                assert Odometry(K)._homography_motion(Hm, mask.reshape(-1) > 0, np.eye(4), _bearings(p0, K), _bearings(p1, K)) is None
     results, odo = run_odometry([Tk @ down for Tk in T], floor, seed=3)
     assert odo.initialized and odo.counts[LOST] == 0
     # looking straight down at it the decomposition is not ambiguous, and it is the motion
@@ -423,7 +423,7 @@ def test_the_homography_is_chosen_for_a_floor_and_never_for_a_cloud_of_points():
     down[:3, :3] = so3_exp(np.array([-np.radians(80.0), 0.0, 0.0]))
     p0, p1 = two_views(floor, T[0] @ down, T[8] @ down)
     Hm, mask = cv2.findHomography(p0, p1, cv2.RANSAC, 1.0)
-    R, t, inliers = Odometry(K)._homography_motion(Hm, mask.reshape(-1) > 0, np.eye(4), p0, p1)
+    R, t, inliers = Odometry(K)._homography_motion(Hm, mask.reshape(-1) > 0, np.eye(4), _bearings(p0, K), _bearings(p1, K))
     truth = np.linalg.inv(T[8] @ down) @ (T[0] @ down)
     assert fs.rotation_deg(R, truth[:3, :3]) < 0.5 and inliers.sum() > 0.9 * len(p0)
     assert np.degrees(np.arccos(t @ truth[:3, 3] / np.linalg.norm(truth[:3, 3]))) < 2.0
