@@ -28,7 +28,8 @@ whether the window became a keyframe. No trained weight is involved.
   adjustment are undone (new landmarks that agree with a bad pose, outnumbering the old ones,
   had rescaled the map; counted in ``rejected_bundles``).
 * **Failures are counted, never raised**: a window with too few tracks keeps the last pose
-  (``HELD``: pauses with no events, textureless views); PnP that fails re-initialises from the
+  (``HELD``: pauses with no events, textureless views); PnP that fails, or gives a pose that
+  moved more than ``max_speed_depths`` scene depths a second, re-initialises from the
   predicted pose with the old scale (``LOST``), and while the new map waits for parallax its
   windows move on at the velocity of the last keyframes (for ``max_carry_s`` at most: the camera
   did not stop because tracking did).
@@ -86,6 +87,7 @@ class OdometryConfig:
     max_reprojection_px: float = 3.0  # landmark observations worse than this after BA are removed
     window: int = 6  # keyframes in the local bundle adjustment
     max_scale_jump: float = 2.0  # a new keyframe's adjustment that scales the map by more is undone
+    max_speed_depths: float = 20.0  # a PnP pose that moved faster (keyframe median depths per second) is LOST
     bundle: BundleConfig = field(default_factory=BundleConfig)
 
 
@@ -587,6 +589,8 @@ class Odometry:
         T_cw = np.eye(4)
         T_cw[:3, :3], T_cw[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
         T_wc = _inverse(T_cw)
+        if self._implausible(t_s, T_wc):
+            return self._lost(t_s, ids, uv)
         mask = np.zeros(len(lm_ids), bool)
         mask[inl] = True
         outliers = lm_ids[~mask]
@@ -618,6 +622,15 @@ class Odometry:
         if self.inertial is not None and self.vi is None:
             self._tracked.append((t_s, T_wc))
         return OdometryResult(T_wc, TRACKED, self._current, int(mask.sum()), outliers)
+
+    def _implausible(self, t_s: float, T_wc: np.ndarray) -> bool:
+        """A pose that moved faster than ``max_speed_depths`` scene depths a second since the last
+        window: PnP on landmarks that no longer agree with the map (their scale run away)."""
+        depth = self._median_depth(self._current)
+        if self._t is None or t_s <= self._t or not np.isfinite(depth):
+            return False
+        speed = np.linalg.norm(T_wc[:3, 3] - self._T[:3, 3]) / (t_s - self._t)
+        return bool(speed > self.config.max_speed_depths * depth)
 
     def _wants_keyframe(self, t_s: float, kf: OdoKeyframe, ids: np.ndarray, uv: np.ndarray, tracked: int) -> bool:
         c = self.config

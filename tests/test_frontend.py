@@ -349,6 +349,22 @@ def test_after_a_lost_track_the_pose_moves_on_while_the_map_starts_again():
             check_accuracy(err < 0.35 * moved, f"window {k}: {err:.3f} m off after {moved:.3f} m")
 
 
+def test_a_pnp_pose_that_runs_away_is_lost_not_tracked():
+    """A window whose tracks put the camera 200 scene depths behind where it was 50 ms before
+    (landmarks that no longer agree with the map: a runaway scale) is LOST, not tracked there:
+    the map starts again from the predicted pose instead of taking that jump."""
+    X = fs.cloud(400, seed=5)
+    T = fs.smooth_trajectory(N, span=1.0)
+    results, odo = run_odometry(T[:20], X, seed=5)
+    assert results[-1].status in MOVING
+    far = T[20].copy()
+    far[:3, 3] -= 200.0 * 3.5 * far[:3, 2]  # backwards along the optical axis: the points shrink to the centre
+    ids, uv = fs.tracks(far, X, K, W, H, np.random.default_rng(5), noise_px=0.0)
+    r = odo.step(DT * 20, ids, uv)
+    assert r.status == LOST
+    assert np.linalg.norm(r.T_wc[:3, 3] - results[-1].T_wc[:3, 3]) < 1.0
+
+
 def test_initialisation_tries_recent_windows_when_the_reference_loses_its_tracks():
     """Tracks that die fast (40% of them each window, as on a fast camera) and a camera that
     turns in place before it moves: when the parallax comes, the reference shares too few tracks
