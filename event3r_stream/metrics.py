@@ -90,21 +90,32 @@ def align(ref_rows: np.ndarray, est_rows: np.ndarray, max_diff: float = 0.01, co
 
     Returns ``(ref, aligned, R, t, s)``: the associated evo trajectories (the estimate aligned,
     a copy) and the alignment ``p -> s R p + t`` that maps estimate coordinates onto the reference.
-    An estimate whose positions span no plane (it stood still: tracking never started) has no
-    Umeyama alignment; it is moved onto the reference's centroid instead (R = I, s = 1).
+    evo refuses a cross-covariance of rank under 2: positions on a line (a slider's ground
+    truth, or an estimate that moved straight). The least-squares alignment is then still
+    Umeyama's closed form, free only in the rotation about the line, which changes neither ATE
+    nor RPE; :func:`~event3r_stream.mapping.geometry.umeyama` takes the SVD's. An estimate or a
+    reference that stood still has none at all: the estimate is moved onto the reference's
+    centroid instead (R = I, s = 1).
     """
     from evo.core import sync
     from evo.core.geometry import GeometryException
+
+    from .mapping.geometry import umeyama
 
     ref, est = sync.associate_trajectories(evo_trajectory(ref_rows), evo_trajectory(est_rows), max_diff=max_diff)
     aligned = copy.deepcopy(est)
     try:
         R, t, s = aligned.align(ref, correct_scale=correct_scale)
     except GeometryException:
-        R, s = np.eye(3), 1.0
-        t = ref.positions_xyz.mean(axis=0) - est.positions_xyz.mean(axis=0)
+        try:
+            S = umeyama(est.positions_xyz, ref.positions_xyz, with_scale=correct_scale)
+            R, t, s = S.R, S.t, S.s
+        except ValueError:
+            R, s = np.eye(3), 1.0
+            t = ref.positions_xyz.mean(axis=0) - est.positions_xyz.mean(axis=0)
         T = np.eye(4)
-        T[:3, 3] = t
+        T[:3, :3], T[:3, 3] = R, t
+        aligned.scale(s)
         aligned.transform(T)
     return ref, aligned, R, t, float(s)
 

@@ -62,6 +62,22 @@ def test_ate_of_an_estimate_that_never_moved_is_the_spread_of_the_reference():
     assert m["ate_rmse"] == pytest.approx(spread) and m["scale"] == 1.0
 
 
+def test_a_straight_reference_is_still_aligned_in_sim3():
+    # A slider's ground truth lies on a line: evo refuses its rank-1 cross-covariance, but the
+    # least-squares similarity exists (free only about the line) and removes scale and rotation.
+    t = np.linspace(0, 2, 40)
+    pos = np.column_stack([2.0 * t, 0.5 * t, np.zeros_like(t)])
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (40, 1))
+    S = Rotation.from_euler("xyz", [0.4, 1.1, -0.7])
+    est_pos = 0.3 * S.apply(pos) + [1.0, -2.0, 0.5]
+    noise = 0.01 * np.random.default_rng(0).normal(size=pos.shape)
+    m = metrics.trajectory_metrics(_tum(t, pos, q), _tum(t, est_pos + noise, q))
+    assert m["scale"] == pytest.approx(1 / 0.3, rel=0.02)
+    assert m["ate_rmse"] < 1.5 * 0.01 * np.sqrt(3) / 0.3  # the noise, in the reference's scale
+    bent = metrics.trajectory_metrics(_tum(t, pos, q), _tum(t, est_pos + [[0.0, 0.2, 0.0]] * (t[:, None] > 1), q))
+    assert bent["ate_rmse"] > 2 * m["ate_rmse"]  # a step that alignment cannot remove still counts
+
+
 def test_ate_equals_a_known_residual_that_alignment_cannot_remove():
     # Cube corners, each pushed along x by d * (sign product): the push has zero mean and no
     # rotational or scale moment, so the best rigid alignment is the identity and ATE = d.
