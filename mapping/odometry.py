@@ -758,15 +758,19 @@ class Odometry:
     def _local_bundle(self, n: int, chain: list[int] | None = None, first_bias_prior: bool = False) -> list[int]:
         """Bundle adjustment over the window's keyframes (or over ``chain``); removes observations
         that stay bad. With the IMU initialised, consecutive keyframes from the one before the
-        window are tied by IMU factors."""
+        window are tied by IMU factors. Tracks live on through LOST, so keyframes of an earlier
+        map see the new map's landmarks: they are held where they are, with the observations
+        that agree with the new map (:meth:`_agreeing`), which tie it to the old one."""
         c = self.config
         window = self._window(n) if chain is None else chain
         lm = self.landmarks
         kf_rows, lm_rows, uv_rows = [], [], []
         for k, kfr in self.keyframes.items():
-            sel = np.fromiter((int(j) in lm for j in kfr.ids), bool, len(kfr.ids))
             if k not in window and k < window[0] - 2 * c.window:
                 continue
+            sel = np.fromiter((int(j) in lm for j in kfr.ids), bool, len(kfr.ids))
+            if k < self._map_start:
+                sel[np.flatnonzero(sel)[~self._agreeing(kfr, kfr.ids[sel], kfr.uv[sel])]] = False
             kf_rows.append(np.full(sel.sum(), k))
             lm_rows.append(kfr.ids[sel])
             uv_rows.append(kfr.uv[sel])
@@ -785,11 +789,11 @@ class Odometry:
         if terms is not None:  # the IMU holds the scale; the gauge is the keyframe before the window
             observed = set(used)  # keyframes of an older map in the chain are held where they are
             used = sorted(observed | set(terms.ids))
-            fixed = {k for k in used if k not in window or k not in observed} or {used[0]}
+            fixed = {k for k in used if k not in window or k not in observed or k < self._map_start} or {used[0]}
             # a whole chain (initialisation, refinement): only the gauge's pose is held
             terms.fixed = fixed & set(terms.ids) - ({used[0]} if chain is not None else set())
         else:
-            fixed = {k for k in used if k not in window}
+            fixed = {k for k in used if k not in window or k < self._map_start}
             free = [k for k in used if k not in fixed]
             if not fixed and len(free) >= 2:
                 fixed, anchor = {free[0]}, (free[0], free[1])
@@ -812,6 +816,14 @@ class Odometry:
         for j in bad:
             lm.pop(int(j), None)
         return [k for k in used if k not in fixed]
+
+    def _agreeing(self, kf: OdoKeyframe, ids: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """Which of keyframe ``kf``'s observations ``uv`` of landmarks ``ids`` reproject in front
+        of it and within ``max_reprojection_px``: an older map's keyframe keeps only those, so a new
+        map that starts a little off neither drags it nor loses the landmarks it saw."""
+        Xc = _in_camera(kf.T_wc, np.stack([self.landmarks[int(j)] for j in ids])) if len(ids) else np.zeros((0, 3))
+        err = np.linalg.norm(_project(Xc, self.K) - uv, axis=1)
+        return (Xc[:, 2] > 0) & (err < self.config.max_reprojection_px)
 
     def _inertial_terms(self, window: list[int], first_bias_prior: bool) -> InertialTerms | None:
         """The IMU part of a bundle adjustment over ``window``: consecutive keyframes from the one

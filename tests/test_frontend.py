@@ -11,6 +11,8 @@ the real event frames, corners and KLT run. Trajectories are Sim(3)-aligned to t
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -363,6 +365,30 @@ def test_a_pnp_pose_that_runs_away_is_lost_not_tracked():
     r = odo.step(DT * 20, ids, uv)
     assert r.status == LOST
     assert np.linalg.norm(r.T_wc[:3, 3] - results[-1].T_wc[:3, 3]) < 1.0
+
+
+def test_a_map_that_starts_again_leaves_the_old_maps_keyframes_where_they_were():
+    """After LOST the tracks live on, so the new map's landmarks carry ids that the old map's
+    keyframes saw. Its bundle adjustment holds those keyframes where they are (their
+    observations tie the new map to the old one) instead of moving them with the new map."""
+    X = fs.cloud(400, seed=6)
+    T = fs.smooth_trajectory(N, span=1.0)
+    results, odo = run_odometry(T[:20], X, seed=6)
+    old = {k: kf.T_wc.copy() for k, kf in odo.keyframes.items()}
+    assert len(old) >= 3 and results[-1].status in MOVING
+    config = odo.config
+    odo.config = replace(config, max_speed_depths=1e-9)  # window 20's true pose taken for a runaway one:
+    ids, uv = fs.tracks(T[20], X, K, W, H, np.random.default_rng(6), noise_px=0.3)
+    assert odo.step(DT * 20, ids, uv).status == LOST  # every landmark retired, the tracks live on
+    odo.config = config
+    rest, _ = run_odometry(T[21:], X, seed=16, odo=odo, t0=DT * 21)
+    for k, T_wc in old.items():
+        np.testing.assert_allclose(odo.keyframes[k].T_wc, T_wc, atol=1e-12, err_msg=f"keyframe {k}")
+    statuses = [r.status for r in rest]
+    started = first_keyframe(statuses)
+    assert all(s in MOVING for s in statuses[started:]), statuses  # the new map keeps its landmarks
+    shared = set(odo.landmarks) & {int(j) for k in old for j in odo.keyframes[k].ids}
+    assert len(shared) >= 20  # the old keyframes saw the new map's points: they were in its adjustment
 
 
 def test_initialisation_tries_recent_windows_when_the_reference_loses_its_tracks():
