@@ -81,7 +81,7 @@ class OdometryConfig:
     keyframe_parallax_px: float = 8.0  # rotation-compensated median parallax since the last keyframe
     keyframe_tracked: float = 0.5  # new keyframe when fewer of its landmarks are still tracked
     max_keyframe_gap_s: float = 1.0
-    max_carry_s: float = 0.3  # after LOST, the last velocity carries the position this long while re-initialising
+    max_carry_s: float = 1.0  # after LOST, the last velocity carries the position this long while re-initialising
     min_angle_deg: float = 1.0  # triangulation angle of a new landmark
     first_seen_angle_deg: float = 2.0  # ... from where its track began (an unrefined PnP pose: noisier)
     max_reprojection_px: float = 3.0  # landmark observations worse than this after BA are removed
