@@ -83,8 +83,8 @@ def warm_up(cfg: dict[str, Any], predictor, windows: int = 3) -> dict[str, int]:
         recon.step(grid, window.t_ref_s, k, encoded=prepared)
     if recon.fmap is None:  # noise makes no keyframe for the geometric front end: warm fusion and pairs apart
         _warm_fusion(recon)
-        encoded = getattr(prepared, "encoded", None)
-        if encoded is not None:
+        if getattr(recon, "net", None) is not None:  # the fused loop encodes keyframes only
+            encoded = predictor.encode(grid)
             predictor.predict_encoded(encoded, encoded)
     return recon.counts
 

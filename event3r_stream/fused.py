@@ -51,7 +51,7 @@ class FusedConfig:
     mode: str = "both"
     covisibility: int = 2  # Event3R factors from a new keyframe to this many previous keyframes
     voxel_fraction: float = 0.01  # fusion voxel edge relative to the first keyframe's median depth
-    recent_windows: int = 64  # windows kept (float16 voxels) so that a keyframe chosen late can be encoded
+    recent_windows: int = 64  # windows' voxels kept so that a keyframe chosen late can be encoded
     geometric: GeometricConfig = field(default_factory=GeometricConfig)
     weights: WeightsConfig = field(default_factory=WeightsConfig)
     densify: densify.DensifyConfig = field(default_factory=densify.DensifyConfig)
@@ -74,18 +74,12 @@ class FusedConfig:
 
 @dataclass(frozen=True)
 class Prepared:
-    """What the encoder thread makes of a window: the event frame and (network on) the encoding."""
+    """What the encoder thread makes of a window: its event frame. The network encodes only the
+    windows that become keyframes (:meth:`FusedReconstruction._encoding`), a fifth of them or
+    fewer: encoding every window ahead cost a core's time for encodings that were thrown away."""
 
     frame: np.ndarray
-    encoded: Any | None
     imu: ImuSamples | None = None  # the IMU samples that came with the window
-
-
-@dataclass
-class _Window:
-    t_s: float
-    vox: np.ndarray  # float16
-    encoded: Any | None
 
 
 class FusedReconstruction:
@@ -107,7 +101,7 @@ class FusedReconstruction:
         self.keyframes: dict[int, float] = {}  # id -> t_s
         self.current = -1
         self.counts = {KEYFRAME: 0, TRACKED: 0, PREDICTED: 0, RESET: 0, "rotation_only": 0}
-        self._recent: collections.OrderedDict[float, _Window] = collections.OrderedDict()
+        self._recent: collections.OrderedDict[float, np.ndarray] = collections.OrderedDict()  # t_s -> voxels
         self._encodings: dict[int, Any] = {}
         self._factors: dict[str, dict[int, float]] = {"geometric": {}, "network": {}}  # id -> noise scale at add
         self._odometry_factor: dict[int, tuple[int, int]] = {}  # keyframe k -> (previous keyframe, factor id)
@@ -118,15 +112,15 @@ class FusedReconstruction:
     # --- the loop ------------------------------------------------------------------------
 
     def encode(self, vox: np.ndarray, window: EventWindow, imu: ImuSamples | None = None) -> Prepared:
-        """The window's frame and encoding: keyframe-independent, so the runner's encoder thread
-        makes them for the next window while ``step`` runs. ``imu``: the samples since the last
-        window's, to its end (they turn a compensated frame; ``step`` hands them to the odometry)."""
-        return Prepared(self.geo.frame(window, imu), None if self.net is None else self.net.encode(vox), imu)
+        """The window's frame: keyframe-independent, so the runner's encoder thread makes it for
+        the next window while ``step`` runs. ``imu``: the samples since the last window's, to its
+        end (they turn a compensated frame; ``step`` hands them to the odometry)."""
+        return Prepared(self.geo.frame(window, imu), imu)
 
     def step(self, vox: np.ndarray, t_s: float, index: int, encoded: Prepared) -> WindowPose:
         """Process one window (``encoded``: its :meth:`encode`) at its centre-bin time ``t_s``."""
         if self.net is not None:
-            self._remember(t_s, vox, encoded.encoded)
+            self._remember(t_s, vox)
         if encoded.imu is not None:
             self.geo.add_imu(encoded.imu)
         r = self.geo.observe(t_s, encoded.frame)
@@ -196,8 +190,8 @@ class FusedReconstruction:
                 out.append((i, first, T_kc))
         return tuple(sorted(out, key=lambda x: x[0]))
 
-    def _remember(self, t_s: float, vox: np.ndarray, enc: Any) -> None:
-        self._recent[t_s] = _Window(t_s, vox.astype(np.float16), enc)
+    def _remember(self, t_s: float, vox: np.ndarray) -> None:
+        self._recent[t_s] = np.array(vox, dtype=np.float32)  # a copy: encoded as the encoder thread made it
         while len(self._recent) > self.config.recent_windows:
             self._recent.popitem(last=False)
 
@@ -318,10 +312,10 @@ class FusedReconstruction:
         if self.net is None:
             return None
         t = self.keyframes[k]
-        w = self._recent.get(t)
-        if w is None:
+        vox = self._recent.get(t)
+        if vox is None:
             return None
-        enc = w.encoded if w.encoded is not None else self.net.encode(w.vox.astype(np.float32))
+        enc = self.net.encode(vox)
         self._encodings[k] = enc
         for old in sorted(self._encodings)[: -self.config.covisibility - 1]:
             del self._encodings[old]

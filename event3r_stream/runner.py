@@ -3,12 +3,14 @@
 Three threads, joined by bounded queues:
 
 1. the source reads event chunks and cuts windows into the window queue;
-2. the encoder voxelizes each window and runs the network's encoder on it (which depends on no
-   keyframe), handing it on through a one-slot queue;
-3. the main thread runs :class:`~event3r_stream.pipeline.Reconstruction` (the pair against the
-   current keyframe, poses, keyframes, fusion) and feeds the sinks.
+2. the encoder voxelizes each window and prepares what depends on no keyframe (the network-only
+   loop, :class:`~event3r_stream.pipeline.Reconstruction`: the network's encoding; the fused loop,
+   :class:`~event3r_stream.fused.FusedReconstruction`: the event frame, its keyframes being
+   encoded when chosen), handing it on through a one-slot queue;
+3. the main thread runs the reconstruction (tracking or pairs, poses, keyframes, fusion) and
+   feeds the sinks.
 
-So the next window is encoded while the current one is paired and mapped: on a CPU that work
+So the next window is prepared while the current one is tracked and mapped: on a CPU that work
 lands on a second core (torch is held to one thread by ``[model] threads``; BENCHMARKS.md).
 
 - Offline (``live=False``) the source waits when the window queue is full: no window is dropped.

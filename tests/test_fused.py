@@ -25,7 +25,6 @@ import frontend_scenes as fs
 from event3r_stream.assembly import build_reconstruction
 from event3r_stream.frontend.network import NetworkSource
 from event3r_stream.frontend.weights import SourceWeights
-from event3r_stream.frontend.geometric import GeometricConfig, GeometricSource
 from event3r_stream.fused import FusedConfig, FusedReconstruction
 from event3r_stream.mapping.geometry import umeyama
 from event3r_stream.mapping import densify, synthetic
@@ -59,7 +58,7 @@ def run_loop(mode: str, windows, truth, wrong: bool = False, frames: dict | None
         vox = np.full((1, 1, 1), k, np.float32)
         prepared = recon.encode(vox, w)
         if frames and k in frames:
-            prepared = type(prepared)(frames[k], prepared.encoded)
+            prepared = type(prepared)(frames[k])
         poses.append(recon.step(vox, w.t_ref_s, k, prepared))
     return poses, recon
 
