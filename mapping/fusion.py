@@ -329,6 +329,17 @@ class _Keyframe:
     conf: np.ndarray  # (H, W) float32
     pose: Sim3  # the pose its current contribution was fused with
     fused: np.ndarray  # flat indices of the pixels that are fused (FusionMap.valid)
+    corners: np.ndarray  # (8, 3): its finite points' bounding box corners, own frame ((0, 3) if none)
+
+
+def _box_corners(pts: np.ndarray) -> np.ndarray:
+    """The 8 corners of the bounding box of a pointmap's finite points ``(8, 3)``; ``(0, 3)`` if none.
+    Kept with the keyframe: :meth:`FusionMap.set_poses` tests every moved keyframe against them."""
+    ok = np.isfinite(pts).all(-1)
+    if not ok.any():
+        return np.zeros((0, 3))
+    lo, hi = pts[ok].min(0), pts[ok].max(0)
+    return np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T.astype(np.float64)
 
 
 @dataclass
@@ -412,12 +423,9 @@ class FusionMap:
     @staticmethod
     def _displacement(k: _Keyframe, pose: Sim3) -> float:
         """Largest displacement of the keyframe's bounding box corners between its and a new pose."""
-        ok = np.isfinite(k.pts).all(-1)
-        if not ok.any():
+        if not len(k.corners):
             return 0.0
-        lo, hi = k.pts[ok].min(0), k.pts[ok].max(0)
-        corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T.astype(np.float64)
-        return float(np.linalg.norm(pose.apply(corners) - k.pose.apply(corners), axis=1).max())
+        return float(np.linalg.norm(pose.apply(k.corners) - k.pose.apply(k.corners), axis=1).max())
 
     # --- fusing -------------------------------------------------------------------------------
 
@@ -435,7 +443,7 @@ class FusionMap:
         return ok
 
     def _keyframe(self, pts: np.ndarray, conf: np.ndarray, pose: Sim3) -> _Keyframe:
-        return _Keyframe(pts, conf, pose, np.flatnonzero(self.valid(pts, conf)))
+        return _Keyframe(pts, conf, pose, np.flatnonzero(self.valid(pts, conf)), _box_corners(pts))
 
     def _world(self, k: _Keyframe) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The keyframe's fused points in the world: ``(keys, weights, points)``."""
