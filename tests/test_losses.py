@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from event3r_stream.training.augment import EventAugment, hflip, swap_views, time_shift
-from event3r_stream.training.losses import avg_dis_normalize, conf_regr3d_loss, regr3d, scale_invariant_depth_loss
+from event3r_stream.training.losses import (avg_dis_normalize, conf_regr3d_loss, correspondence_loss, regr3d,
+                                            scale_invariant_depth_loss)
 from synthetic_pairs import PlanePairs
 
 
@@ -123,3 +124,35 @@ def test_scale_invariant_depth_loss_ignores_scale_and_invalid_pixels_and_grows_w
     small = float(scale_invariant_depth_loss(depth * noise, depth, valid))
     assert small == pytest.approx(0.01, rel=0.3)  # variance of the log error: 0.1^2
     assert float(scale_invariant_depth_loss(depth * noise**3, depth, valid)) > 5 * small
+
+
+def _own_points(batch):
+    """View 2's points in its own frame: what a prediction that saw no motion would give."""
+    z, K = batch["depth2"], batch["K"]
+    H, W = z.shape[-2:]
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    x = (u - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None]
+    y = (v - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None]
+    return torch.stack([x * z, y * z, z], -1), u, v
+
+
+def test_correspondence_loss_is_the_mean_flow_error_in_widths_and_blind_to_scale(batch):
+    gt2, valid2, K = batch["pts2"], batch["valid2"], batch["K"]
+    for scale in (1.0, 0.02, 50.0):
+        assert float(correspondence_loss(scale * gt2, gt2, valid2, K)) < 1e-6
+    # predicting no motion: each view-2 pixel lands on itself, the true one where T_12 takes it
+    own, u, v = _own_points(batch)
+    uv_true = torch.stack([K[:, 0, 0, None, None] * gt2[..., 0] / gt2[..., 2] + K[:, 0, 2, None, None],
+                           K[:, 1, 1, None, None] * gt2[..., 1] / gt2[..., 2] + K[:, 1, 2, None, None]], -1)
+    flow = (uv_true - torch.stack([u, v], -1)).norm(dim=-1) / gt2.shape[-2]
+    expected = flow.clamp(max=1.0)[valid2.bool() & (gt2[..., 2] > 0)].mean()
+    assert float(expected) > 0.02  # the pairs move
+    assert float(correspondence_loss(3.0 * own, gt2, valid2, K)) == pytest.approx(float(expected), rel=1e-4)
+
+
+def test_correspondence_loss_follows_the_horizontal_flip(batch):
+    own, _, _ = _own_points(batch)
+    flipped = hflip({**batch, "pts1": batch["pts1"], "pts2": own}, torch.ones(3, dtype=torch.bool))
+    truth = hflip(batch, torch.ones(3, dtype=torch.bool))
+    assert float(correspondence_loss(flipped["pts2"], truth["pts2"], truth["valid2"], truth["K"])) == pytest.approx(
+        float(correspondence_loss(own, batch["pts2"], batch["valid2"], batch["K"])), rel=1e-4)

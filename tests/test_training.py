@@ -18,7 +18,7 @@ from event3r_stream.model.checkpoint import sidecar
 from event3r_stream.training.augment import EventAugment
 from event3r_stream.training.config import load_train_config, train_config_from_dict
 from event3r_stream.training.logbook import read_log
-from event3r_stream.training.losses import conf_regr3d_loss, scale_invariant_depth_loss
+from event3r_stream.training.losses import conf_regr3d_loss, correspondence_loss, scale_invariant_depth_loss
 from event3r_stream.training.mbm import MaskedBinModeling, MBMSettings
 from event3r_stream.training.objectives import FinetuneObjective, LossWeights, PretrainObjective
 from event3r_stream.training.trainer import Dist, Trainer, epoch_sampler, lr_at
@@ -100,23 +100,33 @@ def test_mbm_loss_falls_on_unlabeled_windows():
     assert after["contrastive"] < before["contrastive"], (before, after)
 
 
-def test_depth_weight_adds_the_scale_invariant_depth_term_of_view_1():
+EXTRA_TERMS = {  # config, weight field, log key, the term from the outputs and the batch
+    "depth": ("finetune-depth", "depth_weight", "silog",
+              lambda o1, o2, b: scale_invariant_depth_loss(o1["pts3d"][..., 2], b["depth1"], b["valid1"])),
+    "correspondence": ("finetune-correspondence", "correspondence_weight", "corr",
+                       lambda o1, o2, b: correspondence_loss(o2["pts3d"], b["pts2"], b["valid2"], b["K"])),
+}
+
+
+@pytest.mark.parametrize("term", sorted(EXTRA_TERMS))
+def test_an_extra_weight_adds_its_term_to_dust3rs_loss(term):
+    config, field, key, loss_of = EXTRA_TERMS[term]
     torch.manual_seed(0)
     ds = PlanePairs(2, width=W, height=H)
     batch = {k: torch.stack([ds[i][k] for i in range(2)]) for k in ds[0]}
     model = build_model(tiny()).eval()
     plain = FinetuneObjective(model, None, LossWeights(), EventAugment())
-    weights = load_train_config("finetune-depth").loss
-    assert weights.depth_weight == 1.0
-    with_depth = FinetuneObjective(model, None, dataclasses.replace(weights, depth_weight=2.5), EventAugment())
+    weights = load_train_config(config).loss
+    assert getattr(weights, field) > 0
+    with_term = FinetuneObjective(model, None, dataclasses.replace(weights, **{field: 2.5}), EventAugment())
     with torch.no_grad():
         base, _ = plain(batch)
-        total, logs = with_depth(batch)
-        out1, _ = model(batch["vox1"], batch["vox2"])
-    silog = scale_invariant_depth_loss(out1["pts3d"][..., 2], batch["depth1"], batch["valid1"])
-    assert float(silog) > 0
-    torch.testing.assert_close(logs["silog"], silog)
-    torch.testing.assert_close(total, base + 2.5 * silog)
+        total, logs = with_term(batch)
+        out1, out2 = model(batch["vox1"], batch["vox2"])
+    extra = loss_of(out1, out2, batch)
+    assert float(extra) > 0
+    torch.testing.assert_close(logs[key], extra)
+    torch.testing.assert_close(total, base + 2.5 * extra)
 
 
 def test_mbm_crop_uses_the_matching_window_of_the_clean_features():

@@ -10,8 +10,8 @@ from typing import Any
 from ..io.files import atomic_path
 
 COLUMNS = [
-    "step", "epoch", "elapsed_s", "lr", "loss", "conf_loss", "regr", "mbm", "contrastive", "consistency",
-    "grad_norm", "val_loss", "val_regr", "val_mbm", "val_contrastive", "val_consistency",
+    "step", "epoch", "elapsed_s", "lr", "loss", "conf_loss", "regr", "silog", "corr", "mbm", "contrastive",
+    "consistency", "grad_norm", "val_loss", "val_regr", "val_mbm", "val_contrastive", "val_consistency",
     "val_absrel", "val_absrel_const",
 ]
 

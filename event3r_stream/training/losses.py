@@ -8,6 +8,11 @@ each view contributes ``mean over valid pixels of (C*l - alpha*log C)``.
 :func:`scale_invariant_depth_loss` is an optional extra term on view 1's depth (Eigen et al.'s
 scale-invariant log error): the 3D regression is dominated by far points, while the depth
 metrics (median-scaled AbsRel) weigh every pixel by its relative error.
+
+:func:`correspondence_loss` is an optional term on view 2's pointmap (MASt3R's matching idea,
+with the simulator's exact correspondences): where each view-2 pixel lands when its point is
+projected into view 1. The projection does not see the scale, and it is what the relative pose
+and the depth of the pair decide together, which the 3D regression's far points drown.
 """
 
 from __future__ import annotations
@@ -72,3 +77,30 @@ def scale_invariant_depth_loss(
     var = (((diff - mean) * valid) ** 2).sum(1) / n
     has = valid.any(1)
     return var[has].mean() if bool(has.any()) else pred_depth.new_zeros(())
+
+
+def correspondence_loss(
+    pred2: torch.Tensor, gt2: torch.Tensor, valid2: torch.Tensor, K: torch.Tensor, min_depth: float = 0.05,
+) -> torch.Tensor:
+    """Mean distance, in image widths and capped at 1, between view 2's predicted and true points
+    ``(B,H,W,3)`` (view 1's frame) projected into view 1 with ``K`` ``(B,3,3)``.
+
+    Both pointmaps are first normalised by their mean distance (so ``min_depth`` is relative to
+    the scene); pixels whose true point is not in front of view 1 have no correspondence there
+    and are left out; predicted depths under ``min_depth`` are clamped (the cap bounds them).
+    """
+    pred, gt = pred2.float(), gt2.float()
+    valid = valid2.bool()
+    _, pred = avg_dis_normalize(pred, pred, valid, valid)
+    _, gt = avg_dis_normalize(gt, gt, valid, valid)
+    valid = valid & (gt[..., 2] > min_depth)
+    if not bool(valid.any()):
+        return pred2.new_zeros(())
+    Kf = K.float()[:, None, None]  # (B,1,1,3,3)
+
+    def project(X: torch.Tensor) -> torch.Tensor:
+        z = X[..., 2].clamp(min=min_depth)
+        return torch.stack([Kf[..., 0, 0] * X[..., 0] / z + Kf[..., 0, 2], Kf[..., 1, 1] * X[..., 1] / z + Kf[..., 1, 2]], -1)
+
+    err = (project(pred) - project(gt)).norm(dim=-1) / pred2.shape[-2]
+    return err.clamp(max=1.0)[valid].mean()

@@ -19,7 +19,7 @@ from torch import nn
 
 from ..model.event3r import Event3R
 from .augment import EventAugment
-from .losses import conf_regr3d_loss, scale_invariant_depth_loss
+from .losses import conf_regr3d_loss, correspondence_loss, scale_invariant_depth_loss
 from .mbm import MaskedBinModeling
 
 Logs = dict[str, torch.Tensor]
@@ -34,6 +34,7 @@ class LossWeights:
     lambda1: float = 1.0  # contrastive
     lambda2: float = 1.0  # consistency
     depth_weight: float = 0.0  # scale-invariant log-depth term on view 1 (0: DUSt3R's loss alone)
+    correspondence_weight: float = 0.0  # view 2's points projected into view 1 (0: none)
 
     def mbm_total(self, terms: Logs, alpha: float) -> torch.Tensor:
         return alpha * terms["mbm"] + self.lambda1 * terms["contrastive"] + self.lambda2 * terms["consistency"]
@@ -83,6 +84,10 @@ class FinetuneObjective(nn.Module):
             silog = scale_invariant_depth_loss(out1["pts3d"][..., 2], batch["depth1"], batch["valid1"])
             loss = loss + self.weights.depth_weight * silog
             logs["silog"] = silog.detach()
+        if self.weights.correspondence_weight:
+            corr = correspondence_loss(out2["pts3d"], batch["pts2"], batch["valid2"], batch["K"])
+            loss = loss + self.weights.correspondence_weight * corr
+            logs["corr"] = corr.detach()
         if self.mbm is not None:
             vox = both_views(batch)
             terms = self.mbm.losses(
