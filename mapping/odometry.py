@@ -302,18 +302,20 @@ class Odometry:
         self._T, self._t = np.asarray(T, dtype=np.float64), t_s
 
     def predicted(self, t_s: float) -> np.ndarray:
-        """The prediction of the pose at ``t_s``: the IMU's once initialised, else constant velocity."""
+        """The prediction of the pose at ``t_s``: the IMU's once initialised, else constant velocity,
+        turned by the gyro where the IMU covers the step (PnP's starting pose, and the pose a map
+        starts again from after LOST: the gyro knows a change of rate that the last step does not)."""
         T = self._imu_pose(t_s)
         if T is not None:
             return T
-        if self._prev_t is None or self._t is None or self._t <= self._prev_t:
-            return self._T.copy()
-        a = (t_s - self._t) / (self._t - self._prev_t)
-        D = _inverse(self._prev_T) @ self._T  # the last step, in the camera frame
-        w = so3_log(D[:3, :3]) * a
         step = np.eye(4)
-        step[:3, :3] = cv2.Rodrigues(w)[0]
-        step[:3, 3] = D[:3, 3] * a
+        if self._prev_t is not None and self._t is not None and self._t > self._prev_t:
+            a = (t_s - self._t) / (self._t - self._prev_t)
+            D = _inverse(self._prev_T) @ self._T  # the last step, in the camera frame
+            step[:3, :3] = cv2.Rodrigues(so3_log(D[:3, :3]) * a)[0]
+            step[:3, 3] = D[:3, 3] * a
+        if self._t is not None and self.inertial is not None and self.inertial.covers(self._t, t_s):
+            step[:3, :3] = self.inertial.rotation(self._t, t_s, self.gyro_bias)
         return self._T @ step
 
     # --- the IMU --------------------------------------------------------------------------

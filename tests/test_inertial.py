@@ -176,3 +176,30 @@ def test_the_imu_carries_the_pose_through_windows_without_events():
     m = fs.ate(g[around], e[around], t[around])
     # the camera moves 0.3 m meanwhile: held still, those windows would be ~0.1 m off
     assert m["ate_rmse"] < 0.02
+
+
+def test_before_the_initialisation_the_gyro_turns_the_predicted_pose():
+    """The camera rocks (its rate changes every window): the constant-velocity prediction's
+    rotation lags, the gyro's does not. Both runs see the same tracks; the IMU is not yet
+    initialised (under a second of motion), so only the prediction's rotation differs."""
+    samples = motion.imu(1.0)
+    X = motion.wall()
+    errors = {}
+    for name, inertial in (("gyro", Inertial()), ("constant velocity", None)):
+        rng = np.random.default_rng(1)
+        odo = Odometry(K, inertial=inertial)
+        err, fed = [], 0
+        for t in np.arange(0.05, 0.6, 0.05):
+            if inertial is not None:  # up to the next window's end
+                odo.add_imu(samples.window(fed, int(t * 1e6) + 75_000))
+                fed = int(t * 1e6) + 75_000
+            ids, uv = fs.tracks(motion.pose(t), X, K, 320, 240, rng, 0.3)
+            odo.step(t, ids, uv)
+            if odo.initialized:
+                step = np.linalg.inv(odo.pose) @ odo.predicted(t + 0.05)
+                true = np.linalg.inv(motion.pose(t)) @ motion.pose(t + 0.05)
+                err.append(np.degrees(np.linalg.norm(so3_log(step[:3, :3].T @ true[:3, :3]))))
+        assert odo.vi is None and len(err) >= 5
+        errors[name] = float(np.mean(err))
+    assert errors["gyro"] < 0.02, errors
+    assert errors["gyro"] < 0.2 * errors["constant velocity"], errors
