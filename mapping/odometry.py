@@ -81,6 +81,7 @@ class OdometryConfig:
     keyframe_parallax_px: float = 8.0  # rotation-compensated median parallax since the last keyframe
     keyframe_tracked: float = 0.5  # new keyframe when fewer of its landmarks are still tracked
     max_keyframe_gap_s: float = 1.0
+    restart_pull: float = 0.5  # a new map after LOST: the last depth pulled this share (in log) to depth_scale
     max_carry_s: float = 1.0  # after LOST, the last velocity carries the position this long while re-initialising
     min_angle_deg: float = 1.0  # triangulation angle of a new landmark
     first_seen_angle_deg: float = 2.0  # ... from where its track began (an unrefined PnP pose: noisier)
@@ -257,6 +258,7 @@ class Odometry:
         self._first: dict[int, tuple[float, np.ndarray]] = {}  # live track id -> (t, uv) where first tracked
         self._first_poses: dict[float, np.ndarray] = {}  # t -> T_wc of the windows in _first
         self._scale_hint: float | None = None  # median landmark depth to re-initialise with
+        self._unit_depth = config.depth_scale  # the first map's median landmark depth, in world units
         self._carry: tuple[float, np.ndarray, np.ndarray] | None = None  # after LOST: (t, position, velocity)
         self._current = -1
 
@@ -430,6 +432,7 @@ class Odometry:
         self._recent = [replace(f, T_wc=pose(f.T_wc)) for f in self._recent]
         if self._scale_hint is not None:
             self._scale_hint *= G.s
+        self._unit_depth *= G.s
 
     # --- initialisation -------------------------------------------------------------------
 
@@ -662,7 +665,9 @@ class Odometry:
             self._carry = (t_s, T[:3, 3].copy(), (kfs[-1].T_wc[:3, 3] - kfs[0].T_wc[:3, 3]) / (kfs[-1].t_s - kfs[0].t_s))
         depths = [self._median_depth(k) for k in list(self.keyframes)[-2:]]
         depths = [d for d in depths if np.isfinite(d)]
-        self._scale_hint = float(np.median(depths)) if depths else self._scale_hint
+        if depths:  # the last keyframes' depth pulled towards the world's unit: restarts do not walk the scale away
+            w = self.config.restart_pull
+            self._scale_hint = float(np.median(depths) ** (1 - w) * self._unit_depth ** w)
         self._retire_landmarks()
         self._advance(t_s, T)
         self._start_reference(_Frame(t_s, T.copy(), ids, uv))

@@ -391,6 +391,31 @@ def test_a_map_that_starts_again_leaves_the_old_maps_keyframes_where_they_were()
     assert len(shared) >= 20  # the old keyframes saw the new map's points: they were in its adjustment
 
 
+def test_a_map_that_starts_again_is_pulled_towards_the_worlds_unit_depth():
+    """Every track lost at once (a jump, as where the looped demo starts over): the new map shares
+    nothing with the old, so its scale is the last keyframes' median depth pulled halfway (in log)
+    to the world's unit (``restart_pull``). Over many restarts, each some percent off, the scale
+    then stays near the unit instead of walking away (on the looped demo it fell to a thousandth
+    of the unit in 90 restarts). Here the world's unit is made 4x the map's depth before the jump."""
+    X = fs.cloud(400, seed=6)
+    T = fs.smooth_trajectory(N, span=1.0)
+    depth = {}
+    for pull in (0.0, 0.5):
+        _, odo = run_odometry(T[:20], X, seed=6, odo=Odometry(K, OdometryConfig(restart_pull=pull)))
+        last = np.median([odo._median_depth(k) for k in list(odo.keyframes)[-2:]])
+        odo._unit_depth = 4.0 * last
+        rng = np.random.default_rng(16)
+        statuses = []
+        for k in range(20, N):  # the same points under new track ids: no landmark is tracked
+            ids, uv = fs.tracks(T[k], X, K, W, H, rng, noise_px=0.3)
+            statuses.append(odo.step(DT * k, ids + 100_000, uv).status)
+        assert statuses[0] == LOST and KEYFRAME in statuses[1:], statuses
+        first_new = min(k for k, kf in odo.keyframes.items() if kf.t_s > DT * 20.5)
+        depth[pull] = odo._median_depth(first_new) / last
+    # the same start, scaled: halfway (in log) to a unit 4x away is 2x what the last depth gives
+    assert depth[0.5] / depth[0.0] == pytest.approx(2.0, rel=0.05), depth
+
+
 def test_initialisation_tries_recent_windows_when_the_reference_loses_its_tracks():
     """Tracks that die fast (40% of them each window, as on a fast camera) and a camera that
     turns in place before it moves: when the parallax comes, the reference shares too few tracks
