@@ -311,13 +311,15 @@ class Odometry:
         if T is not None:
             return T
         step = np.eye(4)
-        if self._prev_t is not None and self._t is not None and self._t > self._prev_t:
+        moving = self._prev_t is not None and self._t is not None and self._t > self._prev_t
+        if moving:
             a = (t_s - self._t) / (self._t - self._prev_t)
             D = _inverse(self._prev_T) @ self._T  # the last step, in the camera frame
-            step[:3, :3] = cv2.Rodrigues(so3_log(D[:3, :3]) * a)[0]
             step[:3, 3] = D[:3, 3] * a
         if self._t is not None and self.inertial is not None and self.inertial.covers(self._t, t_s):
             step[:3, :3] = self.inertial.rotation(self._t, t_s, self.gyro_bias)
+        elif moving:
+            step[:3, :3] = cv2.Rodrigues(so3_log(D[:3, :3]) * a)[0]
         return self._T @ step
 
     # --- the IMU --------------------------------------------------------------------------
