@@ -64,7 +64,8 @@ def reprojection_errors(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarra
 
 def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], obs: Observations,
                   K: np.ndarray, fixed: set[int], config: BundleConfig = BundleConfig(),
-                  scale_anchor: tuple[int, int] | None = None, inertial: InertialTerms | None = None
+                  scale_anchor: tuple[int, int] | None = None, inertial: InertialTerms | None = None,
+                  rotations: list[tuple[int, int, np.ndarray, float]] = ()
                   ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
     """Refine the keyframe poses ``T_wc`` (4x4) and landmark ``points`` (3,) from ``obs``.
 
@@ -73,7 +74,8 @@ def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], ob
     common landmarks, or one keyframe and a ``scale_anchor`` ``(a, b)`` whose centre distance is kept;
     otherwise the monocular problem keeps a scale freedom. With ``inertial`` (IMU factors between
     its keyframes, which set the scale) one fixed keyframe is enough; its velocities and biases
-    are updated in place with the solution.
+    are updated in place with the solution. ``rotations``: ``(a, b, R_ab, sigma)``, a measured
+    rotation of keyframe ``b`` in keyframe ``a``'s frame (the gyro's) held at ``sigma`` radians.
     """
     cal = gtsam.Cal3_S2(float(K[0, 0]), float(K[1, 1]), float(K[0, 1]), float(K[0, 2]), float(K[1, 2]))
     pix = gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma)
@@ -99,6 +101,8 @@ def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], ob
         graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, noise, _X(kf), _L(lm), cal))
     if inertial is not None:
         inertial.add_to(graph, values, _X)
+    for a, b, R_ab, sigma in rotations:
+        _add_rotation(graph, T_wc, a, b, R_ab, sigma)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(config.iterations)
     try:
@@ -112,6 +116,16 @@ def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], ob
     if scale_anchor is not None:
         _rescale_about(poses, pts, scale_anchor, dist, fixed)
     return poses, pts
+
+
+def _add_rotation(graph: gtsam.NonlinearFactorGraph, T_wc: dict[int, np.ndarray], a: int, b: int,
+                  R_ab: np.ndarray, sigma: float) -> None:
+    """A between factor on the rotation of ``b`` in ``a`` alone: its translation (the current
+    one) is held a thousand units loose, so that only the rotation is measured."""
+    D = np.linalg.inv(np.asarray(T_wc[a], dtype=np.float64)) @ np.asarray(T_wc[b], dtype=np.float64)
+    measured = gtsam.Pose3(gtsam.Rot3(np.asarray(R_ab, dtype=np.float64)), D[:3, 3])
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma] * 3 + [1e3] * 3))
+    graph.add(gtsam.BetweenFactorPose3(_X(a), _X(b), measured, noise))
 
 
 def _rescale_about(poses: dict[int, np.ndarray], pts: dict[int, np.ndarray], anchor: tuple[int, int],

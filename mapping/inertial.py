@@ -53,6 +53,8 @@ class InertialConfig:
     fixed_velocity_sigma: float = 0.05  # velocity prior of a keyframe held fixed (m/s)
     fixed_bias_sigma: float = 0.02  # bias prior of a keyframe held fixed (m/s^2 and rad/s)
     loose_velocity_sigma: float = 10.0  # a velocity no IMU factor reaches (m/s)
+    rotation_prior: bool = True  # the gyro's turn as a prior on PnP's rotation and, before the initialisation, the keyframes'
+    rotation_rate_sigma: float = 0.02  # ... its sigma per second of the turn (rad/s: an unknown bias of that size)
 
     @classmethod
     def from_dict(cls, d: dict) -> "InertialConfig":
@@ -150,6 +152,13 @@ class Inertial:
         if not len(dt):
             return np.eye(3)
         return R_ci @ _ordered_product((gyro - bg) * dt[:, None]) @ R_ci.T
+
+    def rotation_sigma(self, t0_s: float, t1_s: float) -> float:
+        """The per-axis sigma (rad) of :meth:`rotation` over ``[t0, t1]``: the gyro's white noise
+        (inflated) and a bias error of ``rotation_rate_sigma``."""
+        c, dt = self.config, max(t1_s - t0_s, 0.0)
+        white = c.noise_inflation * c.noise.gyroscope_noise_density
+        return float(np.sqrt(white ** 2 * dt + (c.rotation_rate_sigma * dt) ** 2))
 
     def held(self, t0_s: float, t1_s: float) -> list[tuple[np.ndarray, np.ndarray, float]]:
         """``(acc, gyro, dt)`` of each sample held over its share of ``[t0, t1]``."""

@@ -39,7 +39,11 @@ whether the window became a keyframe. No trained weight is involved.
   from then on the local bundle adjustment holds IMU factors between consecutive keyframes (the
   scale needs no anchor, and a reset map stays tied to the old one through them), tracking is
   predicted by the IMU, and held windows are carried by it. Before that the gyroscope turns held
-  windows.
+  windows and the prediction. Throughout, the gyro's turn since the last window is a prior on
+  PnP's rotation (``mapping.resection``) and is fused with the bearings' rotation while a map
+  waits for parallax, and before the initialisation its turn between keyframes is a term of the
+  bundle adjustment (``rotation_prior``): tracks a pixel or two off trade rotation for
+  translation, the gyro does not.
 
 Poses are ``T_wc`` 4x4 in the odometry's world: the first reference frame's camera is the
 origin (or ``origin`` if given), in the units fixed at initialisation (metres, z up, after the
@@ -59,6 +63,7 @@ import gtsam
 
 from .bundle import BundleConfig, Observations, bundle_adjust, reprojection_errors
 from .inertial import Inertial, InertialTerms, initialise, make_bias
+from .resection import fuse_rotation, refine_pose
 from .sim3 import Sim3, so3_log
 
 # What a window's geometric pose is based on.
@@ -353,6 +358,14 @@ class Odometry:
         nav = pim.predict(gtsam.NavState(gtsam.Pose3(kf.T_wc), kf.velocity), make_bias(kf.bias))
         return nav.pose().matrix(), np.asarray(nav.velocity())
 
+    def _gyro_turn(self, t0_s: float | None, t1_s: float) -> tuple[np.ndarray, float] | None:
+        """``(R_01, sigma)``: the gyro's rotation from ``t0`` to ``t1`` (less the bias estimate) and
+        its sigma, where the IMU covers the step and ``rotation_prior`` is on; else None."""
+        ine = self.inertial
+        if ine is None or not ine.config.rotation_prior or t0_s is None or t1_s <= t0_s or not ine.covers(t0_s, t1_s):
+            return None
+        return ine.rotation(t0_s, t1_s, self.gyro_bias), ine.rotation_sigma(t0_s, t1_s)
+
     def _imu_pose(self, t_s: float) -> np.ndarray | None:
         state = self._imu_state(t_s)
         return None if state is None else state[0]
@@ -447,15 +460,20 @@ class Odometry:
             return OdometryResult(self._T.copy(), INIT, self._current, len(ids), np.zeros(0, np.int64))
         ref = self._ref
         common, ia, ib = np.intersect1d(ref.ids, ids, return_indices=True)
-        if len(common) < c.min_tracks:  # the reference is lost from view: start again from here
-            self._start_reference(_Frame(t_s, self._T.copy(), ids, uv))
-            return self._rotation_result(t_s, self._T, len(common), np.zeros(0, np.int64), ids, uv)
+        if len(common) < c.min_tracks:  # the reference is lost from view: start again from here,
+            T = self.predicted(t_s)  # where the camera has turned meanwhile
+            self._start_reference(_Frame(t_s, T, ids, uv))
+            return self._rotation_result(t_s, T, len(common), np.zeros(0, np.int64), ids, uv)
         f0, f1 = _bearings(ref.uv[ia], self.K), _bearings(uv[ib], self.K)
         R_10, rot_in = rotation_between(f0, f1)
         parallax = np.linalg.norm(_project(f0 @ R_10.T, self.K) - uv[ib], axis=1)
         outliers = common[~rot_in & (parallax > 5 * max(np.median(parallax), 1.0))]
         T_rot = ref.T_wc.copy()
         T_rot[:3, :3] = self._ray_rotation(ids, uv, ref.T_wc[:3, :3] @ R_10.T)
+        turn = self._gyro_turn(self._t, t_s)
+        if turn is not None:  # the bearings' rotation absorbs any translation: the gyro's holds more
+            sigma = c.bundle.pixel_sigma / self.K[0, 0] / np.sqrt(max(int(rot_in.sum()), 1))
+            T_rot[:3, :3] = fuse_rotation(self._T[:3, :3] @ turn[0], turn[1], T_rot[:3, :3], sigma)
         made = None
         if float(np.median(parallax)) >= c.init_parallax_px:
             for frame in (ref, *self._recent):  # the widest baseline first
@@ -595,6 +613,10 @@ class Odometry:
         rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[has][inl], self.K, None, rvec, tvec)
         T_cw = np.eye(4)
         T_cw[:3, :3], T_cw[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+        turn = self._gyro_turn(self._t, t_s)
+        if turn is not None:  # the gyro's turn since the last window holds most of the rotation
+            T_cw = refine_pose(X[inl], uv[has][inl], self.K, T_cw, (self._T[:3, :3] @ turn[0]).T, turn[1],
+                               c.bundle.pixel_sigma, c.bundle.huber_k)
         T_wc = _inverse(T_cw)
         if self._implausible(t_s, T_wc):
             return self._lost(t_s, ids, uv)
@@ -812,8 +834,9 @@ class Odometry:
                 return []
         poses = {k: self.keyframes[k].T_wc for k in used}
         points = {int(j): lm[int(j)] for j in points_ids}
+        rotations = [] if terms is not None else self._gyro_rotations(used)  # (IMU factors hold the rotation)
         poses, points = bundle_adjust(poses, points, obs, self.K, fixed, c.bundle, scale_anchor=anchor,
-                                      inertial=terms)
+                                      inertial=terms, rotations=rotations)
         if terms is not None:
             for k in terms.ids:
                 self.keyframes[k].velocity, self.keyframes[k].bias = terms.velocity[k], terms.bias[k]
@@ -825,6 +848,15 @@ class Odometry:
         for j in bad:
             lm.pop(int(j), None)
         return [k for k in used if k not in fixed]
+
+    def _gyro_rotations(self, used: list[int]) -> list[tuple[int, int, np.ndarray, float]]:
+        """The gyro's turn between consecutive keyframes of ``used`` (sorted), as bundle terms."""
+        out = []
+        for a, b in zip(used[:-1], used[1:]):
+            turn = self._gyro_turn(self.keyframes[a].t_s, self.keyframes[b].t_s)
+            if turn is not None:
+                out.append((a, b, *turn))
+        return out
 
     def _agreeing(self, kf: OdoKeyframe, ids: np.ndarray, uv: np.ndarray) -> np.ndarray:
         """Which of keyframe ``kf``'s observations ``uv`` of landmarks ``ids`` reproject in front

@@ -203,3 +203,28 @@ def test_before_the_initialisation_the_gyro_turns_the_predicted_pose():
         errors[name] = float(np.mean(err))
     assert errors["gyro"] < 0.02, errors
     assert errors["gyro"] < 0.2 * errors["constant velocity"], errors
+
+
+def test_the_gyros_turn_holds_the_tracked_rotation():
+    """Tracks a pixel off the truth: PnP and the keyframe adjustment alone let each window's turn
+    err by a tenth of a degree; with the gyro's turn as a prior (its bias of 0.02 rad/s unknown to
+    the odometry, which is not initialised) the windows follow the camera's rotation closer."""
+    bias = np.array([0.0, 0, 0, 0.02, -0.01, 0.01])
+    samples = motion.imu(1.2, bias=bias)
+    X = motion.wall(3000)
+    errors = {}
+    for name, on in (("prior", True), ("PnP alone", False)):
+        rng = np.random.default_rng(2)
+        odo = Odometry(K, inertial=_inertial(samples, rotation_prior=on, init_min_span_s=5.0))
+        err, last = [], None
+        for t in np.arange(0.05, 1.1, 0.05):
+            ids, uv = fs.tracks(motion.pose(t), X, K, 320, 240, rng, 1.0)
+            r = odo.step(t, ids, uv)
+            if last is not None and r.status in ("tracked", "keyframe"):
+                step = np.linalg.inv(last[1]) @ r.T_wc
+                true = np.linalg.inv(motion.pose(last[0])) @ motion.pose(t)
+                err.append(np.degrees(np.linalg.norm(so3_log(step[:3, :3].T @ true[:3, :3]))))
+            last = (t, r.T_wc)
+        assert odo.vi is None and len(err) >= 4, (name, len(err))
+        errors[name] = float(np.mean(err))
+    assert errors["prior"] < 0.5 * errors["PnP alone"], errors

@@ -1,0 +1,70 @@
+"""A camera's pose from known points, with the gyroscope's rotation as a prior.
+
+PnP on a few landmarks tracked to a pixel or two trades rotation for translation (on a narrow
+field of view a small turn and a small sideways step move the image alike), while the gyroscope
+measures the turn since the last window to a few hundredths of a degree. :func:`refine_pose` is
+Gauss-Newton on the Huber-weighted reprojection errors and, when given, the rotation's distance
+from the gyro's, so that the points decide the translation and the gyro most of the rotation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .sim3 import so3_exp, so3_log
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(N, 3) vectors -> (N, 3, 3) cross-product matrices."""
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    return S - S.transpose(0, 2, 1)
+
+
+def refine_pose(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_cw: np.ndarray,
+                R_cw_prior: np.ndarray | None = None, rotation_sigma: float = np.inf,
+                pixel_sigma: float = 1.0, huber_k: float = 1.345, iterations: int = 6) -> np.ndarray:
+    """The world-to-camera pose ``T_cw`` (4x4) refined on points ``X`` (N, 3) seen at undistorted
+    pixels ``uv`` (N, 2), with ``R_cw_prior`` (3x3) held at ``rotation_sigma`` (radians, per axis)
+    when given. Perturbations act on the camera frame: ``x_c -> Exp(w) x_c + v``."""
+    R, t = np.array(T_cw[:3, :3], dtype=np.float64), np.array(T_cw[:3, 3], dtype=np.float64)
+    X, uv = np.asarray(X, dtype=np.float64), np.asarray(uv, dtype=np.float64)
+    fx, fy = K[0, 0], K[1, 1]
+    prior = R_cw_prior is not None and np.isfinite(rotation_sigma) and rotation_sigma > 0
+    for _ in range(iterations):
+        Xc = X @ R.T + t
+        z = np.maximum(Xc[:, 2], 1e-9)
+        e = np.stack([fx * Xc[:, 0] / z + K[0, 2], fy * Xc[:, 1] / z + K[1, 2]], axis=1) - uv
+        # d(pixel)/d(x_c), then d(x_c)/d[w, v] = [-[x_c]x, I]
+        P = np.zeros((len(X), 2, 3))
+        P[:, 0, 0], P[:, 0, 2] = fx / z, -fx * Xc[:, 0] / z ** 2
+        P[:, 1, 1], P[:, 1, 2] = fy / z, -fy * Xc[:, 1] / z ** 2
+        J = np.concatenate([-P @ _skew(Xc), P], axis=2)  # (N, 2, 6)
+        norm = np.linalg.norm(e, axis=1) / pixel_sigma
+        w = np.where(norm <= huber_k, 1.0, huber_k / np.maximum(norm, 1e-12)) / pixel_sigma ** 2
+        H = np.einsum("n,nai,naj->ij", w, J, J)
+        g = np.einsum("n,nai,na->i", w, J, e)
+        if prior:
+            r = so3_log(R_cw_prior.T @ R)  # d r / d w = R^T (to first order)
+            Jr = np.zeros((3, 6))
+            Jr[:, :3] = R.T
+            H += Jr.T @ Jr / rotation_sigma ** 2
+            g += Jr.T @ r / rotation_sigma ** 2
+        try:
+            step = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+        except np.linalg.LinAlgError:
+            break
+        dR = so3_exp(step[:3])
+        R, t = dR @ R, dR @ t + step[3:]
+        if np.linalg.norm(step) < 1e-10:
+            break
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R, t
+    return out
+
+
+def fuse_rotation(R_a: np.ndarray, sigma_a: float, R_b: np.ndarray, sigma_b: float) -> np.ndarray:
+    """The information-weighted mean of two estimates of one rotation (per-axis sigmas in
+    radians): ``R_a`` turned towards ``R_b`` by ``sigma_a^2 / (sigma_a^2 + sigma_b^2)`` of the way."""
+    w = sigma_a ** 2 / max(sigma_a ** 2 + sigma_b ** 2, 1e-30)
+    return R_a @ so3_exp(w * so3_log(R_a.T @ R_b))
