@@ -154,8 +154,9 @@ class FusedReconstruction:
     def _revise_unanchored(self, kf: int, index: int, t_s: float, T_wc: np.ndarray | None
                            ) -> tuple[tuple[int, int, np.ndarray], ...]:
         """Windows placed before the odometry initialised got its rotation only. Once the first two
-        keyframes exist, those between them are placed on the motion between the two (rotation
-        and translation interpolated in time, anchored on the nearer); those before the first
+        keyframes exist, those between them are placed on the motion between the two (the
+        translation interpolated in time, and the rotation too where the window was held, else
+        its own: the gyro's and the bearings'; anchored on the nearer); those before the first
         that were measured (``T_wc`` not None) keep their rotation and move back along that
         motion for ``max_carry_s`` at most (the camera moved while the map waited for parallax,
         or for tracks that stayed in view), anchored on the first."""
@@ -174,13 +175,15 @@ class FusedReconstruction:
         if t1 <= t0:
             return ()
         T_01 = odo.relative_sim(first, later[0]).T_wc  # in the first's unit
-        between = [(i, t) for i, t, _ in pending if t0 <= t <= t1]
+        between = [(i, t, T_w) for i, t, T_w in pending if t0 <= t <= t1]
         out = []
         if between:  # each anchored on the nearer keyframe, so that both keyframes' later refinement carries them
-            T = interpolate(tum_rows([t0, t1], np.stack([np.eye(4), T_01])), [t for _, t in between])
+            T = interpolate(tum_rows([t0, t1], np.stack([np.eye(4), T_01])), [t for _, t, _ in between])
             T_10 = np.linalg.inv(T_01)
-            out = [(i, first, T_kc) if t - t0 <= t1 - t else (i, later[0], T_10 @ T_kc)
-                   for (i, t), T_kc in zip(between, T)]
+            for (i, t, T_w), T_kc in zip(between, T):
+                if T_w is not None:
+                    T_kc[:3, :3] = odo.relative_sim(first, T_w).T_wc[:3, :3]
+                out.append((i, first, T_kc) if t - t0 <= t1 - t else (i, later[0], T_10 @ T_kc))
         velocity = T_01[:3, 3] / (t1 - t0)
         carry = self.geo.config.odometry.max_carry_s
         for i, t, T_w in pending:

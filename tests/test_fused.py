@@ -29,7 +29,7 @@ from event3r_stream.fused import FusedConfig, FusedReconstruction
 from event3r_stream.mapping.geometry import umeyama
 from event3r_stream.mapping import densify, synthetic
 from event3r_stream.mapping.posegraph import PoseGraph
-from event3r_stream.mapping.sim3 import Sim3, so3_exp
+from event3r_stream.mapping.sim3 import Sim3, so3_exp, so3_log
 from event3r_stream.pipeline import KEYFRAME, PREDICTED, RESET, TRACKED, Reconstruction
 from event3r_stream.voxel import Voxelizer
 
@@ -453,6 +453,13 @@ def test_the_written_trajectory_follows_the_optimised_keyframes():
     assert written["ate_rmse"] < 0.02 * written["path_length"], written
     early = sorted(revised)  # they move now (the rotation-only poses stood at the origin)
     assert np.ptp(placed[early, :3, 3], axis=0).max() > 0.2 * np.ptp(scene.truth[early, :3, 3], axis=0).max()
+    # and each keeps the turn it was measured with, not one interpolated between the keyframes
+    streamed = trajectory(poses)[:, :3, :3]
+    pairs = [(a, b) for a, b in zip(early[:-1], early[1:]) if revised[a][0] == revised[b][0]]
+    assert pairs
+    for a, b in pairs:
+        kept, measured = placed[a, :3, :3].T @ placed[b, :3, :3], streamed[a].T @ streamed[b]
+        assert np.linalg.norm(so3_log(kept.T @ measured)) < 1e-6, (a, b)
 
 
 def test_windows_before_a_restarted_reference_move_back_along_the_first_motion():
