@@ -63,7 +63,7 @@ import gtsam
 
 from .bundle import BundleConfig, Observations, bundle_adjust, reprojection_errors
 from .inertial import Inertial, InertialTerms, initialise, make_bias
-from .resection import fuse_rotation, refine_pose
+from .resection import fuse_rotation, refine_pose, translation_given_rotation
 from .sim3 import Sim3, so3_log
 
 # What a window's geometric pose is based on.
@@ -477,7 +477,7 @@ class Odometry:
         made = None
         if float(np.median(parallax)) >= c.init_parallax_px:
             for frame in (ref, *self._recent):  # the widest baseline first
-                made = self._two_view(frame, ids, uv)
+                made = self._two_view(frame, t_s, ids, uv)
                 if made is not None:
                     break
         if made is None:
@@ -534,11 +534,13 @@ class Odometry:
         self.counts[ROTATION] += 1
         return OdometryResult(self._T.copy(), ROTATION, self._current, inliers, outliers)
 
-    def _two_view(self, frame: _Frame, ids: np.ndarray, uv: np.ndarray):
-        """The map's start from ``frame`` to this window: essential matrix (or, for a scene that
-        is mostly one plane, a homography: ORB-SLAM's model selection), relative pose and
+    def _two_view(self, frame: _Frame, t_s: float, ids: np.ndarray, uv: np.ndarray):
+        """The map's start from ``frame`` to this window (at ``t_s``): essential matrix (or, for a
+        scene that is mostly one plane, a homography: ORB-SLAM's model selection), relative pose and
         triangulated landmarks, as ``(frame, T_wc, inliers, common ids, landmarks)``; None if not
-        well posed (too few common tracks, too little angle, or a rotation explains as much)."""
+        well posed (too few common tracks, too little angle, or a rotation explains as much).
+        Where the gyro covers the two, its rotation replaces the model's and the tracks give the
+        translation's direction alone (:func:`translation_given_rotation`)."""
         c = self.config
         common, ia, ib = np.intersect1d(frame.ids, ids, return_indices=True)
         if len(common) < c.init_min_inliers:
@@ -556,6 +558,10 @@ class Odometry:
             _, R, t, mask = cv2.recoverPose(E, p0, p1, self.K, mask=mask)
             motion = R, t.reshape(3), mask.reshape(-1) > 0
         R, t, inl = motion
+        turn = self._gyro_turn(frame.t_s, t_s)
+        if turn is not None:
+            R = turn[0].T
+            t, inl = translation_given_rotation(f0, f1, R, c.ransac_px / self.K[0, 0], inl)
         if inl.sum() < c.init_min_inliers or inl.sum() < 1.5 * rotation_between(f0, f1)[1].sum():
             return None  # (the rotation explains as much: no baseline yet)
         T_cur = _moved(T_ref, R, t)

@@ -1,10 +1,13 @@
-"""A camera's pose from known points, with the gyroscope's rotation as a prior.
+"""Camera poses with the gyroscope's rotation as a prior: from known points, and between two views.
 
 PnP on a few landmarks tracked to a pixel or two trades rotation for translation (on a narrow
 field of view a small turn and a small sideways step move the image alike), while the gyroscope
 measures the turn since the last window to a few hundredths of a degree. :func:`refine_pose` is
 Gauss-Newton on the Huber-weighted reprojection errors and, when given, the rotation's distance
 from the gyro's, so that the points decide the translation and the gyro most of the rotation.
+Between two views a short baseline leaves the essential matrix's rotation degrees off (3-4° on
+the sparse validation sequences, where the gyro's is within 0.1°): :func:`translation_given_rotation`
+takes the rotation as known and finds only the translation's direction from the tracks.
 """
 
 from __future__ import annotations
@@ -68,3 +71,36 @@ def fuse_rotation(R_a: np.ndarray, sigma_a: float, R_b: np.ndarray, sigma_b: flo
     radians): ``R_a`` turned towards ``R_b`` by ``sigma_a^2 / (sigma_a^2 + sigma_b^2)`` of the way."""
     w = sigma_a ** 2 / max(sigma_a ** 2 + sigma_b ** 2, 1e-30)
     return R_a @ so3_exp(w * so3_log(R_a.T @ R_b))
+
+
+def translation_given_rotation(f0: np.ndarray, f1: np.ndarray, R_10: np.ndarray, threshold: float,
+                               inliers: np.ndarray | None = None, iterations: int = 3
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """The unit translation ``t_10`` (``x_1 = R_10 x_0 + t_10``) of bearings ``f0`` -> ``f1`` (N, 3)
+    under a known rotation, and its inliers: each pair's epipolar constraint
+    ``t . (R f0 x f1) = 0`` is linear in ``t``, so ``t`` is the least singular vector of those rows
+    over ``inliers`` (all if None), each row weighted to give ``f1``'s angle off the epipolar plane
+    of ``t`` and ``R f0``, then refitted on the pairs within ``threshold`` of it (radians); its sign
+    is the one that puts more of them in front of both views."""
+    Rf0 = f0 @ R_10.T
+    Rf0 = Rf0 / np.linalg.norm(Rf0, axis=1)[:, None]
+    f1 = f1 / np.linalg.norm(f1, axis=1)[:, None]
+    A = np.cross(Rf0, f1)  # t . A_i = the triple product [f1, t, R f0] (sign aside)
+    inl = np.ones(len(A), bool) if inliers is None else np.asarray(inliers, bool).copy()
+    w = np.ones(len(A))
+    t = np.zeros(3)
+    for _ in range(iterations):
+        if inl.sum() < 2:
+            break
+        t = np.linalg.svd(A[inl] * w[inl, None])[2][-1]
+        w = 1.0 / np.maximum(np.linalg.norm(np.cross(t, Rf0), axis=1), 1e-6)  # angle = triple / |t x R f0|
+        inl = np.abs(A @ t) * w < threshold
+    # depths along both rays (d0 R f0 - d1 f1 = -t, least squares per pair: 2x2 normal equations)
+    a, b = Rf0[inl], f1[inl]
+    ab, aa, bb = np.sum(a * b, 1), np.sum(a * a, 1), np.sum(b * b, 1)
+    det = aa * bb - ab ** 2
+    r0, r1 = -(a @ t), b @ t
+    d0, d1 = (bb * r0 + ab * r1) / np.where(det > 1e-12, det, np.inf), (ab * r0 + aa * r1) / np.where(det > 1e-12, det, np.inf)
+    if ((d0 < 0) & (d1 < 0)).sum() > ((d0 > 0) & (d1 > 0)).sum():
+        t = -t
+    return t, inl
