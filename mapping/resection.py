@@ -73,28 +73,42 @@ def fuse_rotation(R_a: np.ndarray, sigma_a: float, R_b: np.ndarray, sigma_b: flo
     return R_a @ so3_exp(w * so3_log(R_a.T @ R_b))
 
 
+def _off_plane(A: np.ndarray, Rf0: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Each ``f1``'s angle off the epipolar plane of ``t`` (M, 3) and ``R f0`` (N, 3): (M, N)."""
+    t = np.atleast_2d(t)
+    return np.abs(t @ A.T) / np.maximum(np.linalg.norm(np.cross(t[:, None], Rf0[None]), axis=2), 1e-9)
+
+
 def translation_given_rotation(f0: np.ndarray, f1: np.ndarray, R_10: np.ndarray, threshold: float,
-                               inliers: np.ndarray | None = None, iterations: int = 3
+                               inliers: np.ndarray | None = None, hypotheses: int = 64, iterations: int = 3
                                ) -> tuple[np.ndarray, np.ndarray]:
     """The unit translation ``t_10`` (``x_1 = R_10 x_0 + t_10``) of bearings ``f0`` -> ``f1`` (N, 3)
-    under a known rotation, and its inliers: each pair's epipolar constraint
-    ``t . (R f0 x f1) = 0`` is linear in ``t``, so ``t`` is the least singular vector of those rows
-    over ``inliers`` (all if None), each row weighted to give ``f1``'s angle off the epipolar plane
-    of ``t`` and ``R f0``, then refitted on the pairs within ``threshold`` of it (radians); its sign
-    is the one that puts more of them in front of both views."""
+    under a known rotation, and its inliers (``f1`` within ``threshold`` radians of the epipolar
+    plane). Each pair's constraint ``t . (R f0 x f1) = 0`` is linear in ``t``: two pairs give a
+    hypothesis (RANSAC over ``hypotheses`` pairs of ``inliers``, all if None), the best one's
+    inliers the weighted least singular vector; its sign the one that puts more points in
+    front of both views."""
     Rf0 = f0 @ R_10.T
     Rf0 = Rf0 / np.linalg.norm(Rf0, axis=1)[:, None]
     f1 = f1 / np.linalg.norm(f1, axis=1)[:, None]
-    A = np.cross(Rf0, f1)  # t . A_i = the triple product [f1, t, R f0] (sign aside)
-    inl = np.ones(len(A), bool) if inliers is None else np.asarray(inliers, bool).copy()
-    w = np.ones(len(A))
-    t = np.zeros(3)
+    A = np.cross(Rf0, f1)
+    pool = np.flatnonzero(np.ones(len(A), bool) if inliers is None else inliers)
+    if len(pool) < 2:
+        return np.zeros(3), np.zeros(len(A), bool)
+    pick = np.random.default_rng(0).integers(0, len(pool), (hypotheses, 2))
+    T = np.cross(A[pool[pick[:, 0]]], A[pool[pick[:, 1]]])
+    T = T[np.linalg.norm(T, axis=1) > 1e-12]
+    T /= np.linalg.norm(T, axis=1)[:, None]
+    if not len(T):
+        return np.zeros(3), np.zeros(len(A), bool)
+    t = T[np.argmax((_off_plane(A, Rf0, T) < threshold).sum(axis=1))]
+    inl = _off_plane(A, Rf0, t)[0] < threshold
     for _ in range(iterations):
         if inl.sum() < 2:
             break
-        t = np.linalg.svd(A[inl] * w[inl, None])[2][-1]
-        w = 1.0 / np.maximum(np.linalg.norm(np.cross(t, Rf0), axis=1), 1e-6)  # angle = triple / |t x R f0|
-        inl = np.abs(A @ t) * w < threshold
+        w = 1.0 / np.maximum(np.linalg.norm(np.cross(t, Rf0[inl]), axis=1), 1e-9)
+        t = np.linalg.svd(A[inl] * w[:, None])[2][-1]
+        inl = _off_plane(A, Rf0, t)[0] < threshold
     # depths along both rays (d0 R f0 - d1 f1 = -t, least squares per pair: 2x2 normal equations)
     a, b = Rf0[inl], f1[inl]
     ab, aa, bb = np.sum(a * b, 1), np.sum(a * a, 1), np.sum(b * b, 1)
