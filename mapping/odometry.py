@@ -89,7 +89,7 @@ class OdometryConfig:
     restart_pull: float = 0.5  # a new map after LOST: the last depth pulled this share (in log) to depth_scale
     max_carry_s: float = 1.0  # after LOST, the last velocity carries the position this long while re-initialising
     min_angle_deg: float = 1.0  # triangulation angle of a new landmark
-    gyro_init_angle_deg: float = 0.75  # a map started under the gyro's rotation: median angle of its landmarks
+    gyro_init_angle_deg: float = 0.7  # a map started under the gyro's rotation: its inliers' median triangulation angle
     first_seen_angle_deg: float = 2.0  # ... from where its track began (an unrefined PnP pose: noisier)
     max_reprojection_px: float = 3.0  # landmark observations worse than this after BA are removed
     window: int = 6  # keyframes in the local bundle adjustment
@@ -569,10 +569,9 @@ class Odometry:
         X, ang = triangulate(T_ref, T_cur, f0, f1)
         z0, z1 = _in_camera(T_ref, X)[:, 2], _in_camera(T_cur, X)[:, 2]
         good = inl & (z0 > 0) & (z1 > 0) & (ang > np.radians(c.min_angle_deg) * 0.5)
-        # enough angle: over the model's inliers; under the gyro's rotation (where every distant
-        # point fits any translation, and no rotation error adds angle) over those that triangulate
-        spread, need = (ang[good], c.gyro_init_angle_deg) if turn is not None else (ang[inl], c.min_angle_deg)
-        if good.sum() < c.init_min_inliers // 2 or np.median(spread) < np.radians(need):
+        # enough angle over the model's inliers (under the gyro's rotation no rotation error adds to it)
+        need = c.min_angle_deg if turn is None else c.gyro_init_angle_deg
+        if good.sum() < c.init_min_inliers // 2 or np.median(ang[inl]) < np.radians(need):
             return None
         scale = (self._scale_hint or c.depth_scale) / float(np.median(z0[good]))
         # scale the new map about the reference camera
