@@ -77,6 +77,8 @@ class OdometryConfig:
     min_tracks: int = 15  # fewer live tracks: the window keeps the last pose (HELD)
     init_parallax_px: float = 1.5  # median parallax left by the best rotation to try initialising
     init_min_inliers: int = 40
+    rotation_only_sigma_deg: float = 0.5  # the bearings' rotation before a map starts, fused with the gyro's: at least
+    # this sigma (a translation that a rotation-only model absorbs: an orbit about the scene looks like a small turn)
     init_candidates: int = 3  # recent windows besides the reference to try the two-view initialisation from
     depth_scale: float = 1.0  # the reference's median landmark depth at initialisation (world units)
     ransac_px: float = 1.0  # essential-matrix RANSAC threshold (pixels)
@@ -473,7 +475,8 @@ class Odometry:
         T_rot[:3, :3] = self._ray_rotation(ids, uv, ref.T_wc[:3, :3] @ R_10.T)
         turn = self._gyro_turn(self._t, t_s)
         if turn is not None:  # the bearings' rotation absorbs any translation: the gyro's holds more
-            sigma = c.bundle.pixel_sigma / self.K[0, 0] / np.sqrt(max(int(rot_in.sum()), 1))
+            sigma = max(c.bundle.pixel_sigma / self.K[0, 0] / np.sqrt(max(int(rot_in.sum()), 1)),
+                        np.radians(c.rotation_only_sigma_deg))
             T_rot[:3, :3] = fuse_rotation(self._T[:3, :3] @ turn[0], turn[1], T_rot[:3, :3], sigma)
         made = None
         if float(np.median(parallax)) >= c.init_parallax_px:
