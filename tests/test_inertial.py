@@ -8,7 +8,7 @@ import pytest
 
 from event3r_stream.imu import ImuNoise, ImuSamples
 from event3r_stream.mapping.inertial import Inertial, InertialConfig, gravity_alignment, initialise
-from event3r_stream.mapping.odometry import HELD, Odometry
+from event3r_stream.mapping.odometry import HELD, ROTATION, Odometry, OdometryConfig
 from event3r_stream.mapping.sim3 import so3_log
 
 import frontend_scenes as fs
@@ -228,3 +228,25 @@ def test_the_gyros_turn_holds_the_tracked_rotation():
         assert odo.vi is None and len(err) >= 4, (name, len(err))
         errors[name] = float(np.mean(err))
     assert errors["prior"] < 0.5 * errors["PnP alone"], errors
+
+
+def test_before_a_map_starts_the_gyro_holds_the_rotation_the_bearings_confuse_with_translation():
+    """The camera moves 0.9 m/s sideways past a wall 4-6 m away while turning: a rotation-only fit
+    of the bearings takes part of the sideways flow for a turn. Held in that phase (no map may
+    start), the windows' rotation follows the gyro's, not the fit's."""
+    samples = motion.imu(0.8)
+    X = motion.wall()
+    config = OdometryConfig(init_parallax_px=1e3)  # the rotation-only phase throughout
+    errors = {}
+    for name, inertial in (("gyro", _inertial(samples)), ("bearings alone", None)):
+        rng = np.random.default_rng(3)
+        odo = Odometry(K, config, origin=motion.pose(0.05), inertial=inertial)
+        err = []
+        for t in np.arange(0.05, 0.75, 0.05):
+            ids, uv = fs.tracks(motion.pose(t), X, K, 320, 240, rng, 0.3)
+            r = odo.step(t, ids, uv)
+            if r.status == ROTATION:
+                err.append(np.degrees(np.linalg.norm(so3_log(r.T_wc[:3, :3].T @ motion.pose(t)[:3, :3]))))
+        assert len(err) >= 10, (name, len(err))
+        errors[name] = float(np.mean(err))
+    assert errors["gyro"] < 0.2 * errors["bearings alone"], errors
