@@ -250,3 +250,27 @@ def test_before_a_map_starts_the_gyro_holds_the_rotation_the_bearings_confuse_wi
         assert len(err) >= 10, (name, len(err))
         errors[name] = float(np.mean(err))
     assert errors["gyro"] < 0.2 * errors["bearings alone"], errors
+
+
+def test_a_map_starts_on_the_gyros_rotation():
+    """Tracks a pixel off the truth: the essential matrix between the map's first two keyframes
+    leaves their relative rotation most of a degree off (four draws); with the gyro's rotation, and
+    the translation's direction found under it, a hundredth."""
+    samples = motion.imu(1.0)
+    X = motion.wall(3000)
+    errors = {}
+    for name, inertial in (("gyro", _inertial(samples, init_min_span_s=5.0)), ("essential matrix", None)):
+        err = []
+        for seed in range(4):
+            rng = np.random.default_rng(seed)
+            odo = Odometry(K, inertial=inertial)
+            t = 0.05
+            while len(odo.keyframes) < 2 and t < 0.8:
+                odo.step(t, *fs.tracks(motion.pose(t), X, K, 320, 240, rng, 1.0))
+                t += 0.05
+            a, b = (odo.keyframes[k] for k in sorted(odo.keyframes)[:2])
+            R_ab = a.T_wc[:3, :3].T @ b.T_wc[:3, :3]
+            true = motion.pose(a.t_s)[:3, :3].T @ motion.pose(b.t_s)[:3, :3]
+            err.append(np.degrees(np.linalg.norm(so3_log(R_ab.T @ true))))
+        errors[name] = float(np.mean(err))
+    assert errors["gyro"] < 0.2 * errors["essential matrix"], errors
