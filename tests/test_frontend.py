@@ -127,6 +127,19 @@ def test_bundle_adjustment_with_a_scale_anchor_refines_the_initial_pair():
     assert angle < 2.0, angle
 
 
+def test_a_measured_rotation_holds_the_initial_pairs_turn():
+    """The initial pair with its second keyframe also turned 1 degree off: a rotation term (the
+    gyro's turn between the two, held at 0.01 degrees) brings the pair's relative rotation to
+    the measured one, which the observations alone leave where the noisy points let it be."""
+    poses, points, obs, truth = initial_pair_problem(seed=2)
+    poses[1][:3, :3] = poses[1][:3, :3] @ so3_exp(np.radians([0.0, 1.0, 0.0]))
+    off = {}
+    for name, rotations in (("alone", ()), ("with the turn", [(0, 1, truth[:3, :3], np.radians(0.01))])):
+        refined, _ = bundle_adjust(poses, points, obs, K, {0}, scale_anchor=(0, 1), rotations=rotations)
+        off[name] = fs.rotation_deg(truth[:3, :3], refined[1][:3, :3])
+    assert off["with the turn"] < 0.03 and off["with the turn"] < 0.2 * off["alone"], off
+
+
 def test_bundle_adjustment_with_two_fixed_keyframes_refines_the_others():
     """The gauge by two fixed keyframes: a perturbed third and fourth keyframe and noisy points
     are refined to the observations (reprojection error at the noise floor)."""
