@@ -12,16 +12,10 @@ takes the rotation as known and finds only the translation's direction from the 
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from .sim3 import so3_exp, so3_log
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(N, 3) vectors -> (N, 3, 3) cross-product matrices."""
-    S = np.zeros((len(v), 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    return S - S.transpose(0, 2, 1)
 
 
 def refine_pose(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_cw: np.ndarray,
@@ -34,36 +28,44 @@ def refine_pose(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_cw: np.ndarray,
     X, uv = np.asarray(X, dtype=np.float64), np.asarray(uv, dtype=np.float64)
     fx, fy = K[0, 0], K[1, 1]
     prior = R_cw_prior is not None and np.isfinite(rotation_sigma) and rotation_sigma > 0
+    J = np.zeros((len(X), 2, 6))
     for _ in range(iterations):
         Xc = X @ R.T + t
-        z = np.maximum(Xc[:, 2], 1e-9)
-        e = np.stack([fx * Xc[:, 0] / z + K[0, 2], fy * Xc[:, 1] / z + K[1, 2]], axis=1) - uv
-        # d(pixel)/d(x_c), then d(x_c)/d[w, v] = [-[x_c]x, I]
-        P = np.zeros((len(X), 2, 3))
-        P[:, 0, 0], P[:, 0, 2] = fx / z, -fx * Xc[:, 0] / z ** 2
-        P[:, 1, 1], P[:, 1, 2] = fy / z, -fy * Xc[:, 1] / z ** 2
-        J = np.concatenate([-P @ _skew(Xc), P], axis=2)  # (N, 2, 6)
+        x, y, z = Xc[:, 0], Xc[:, 1], np.maximum(Xc[:, 2], 1e-9)
+        e = np.stack([fx * x / z + K[0, 2], fy * y / z + K[1, 2]], axis=1) - uv
+        # d(pixel)/d[w, v]: the projection's Jacobian times [-[x_c]x, I]
+        J[:, 0, :] = np.stack([-fx * x * y / z ** 2, fx * (1 + x ** 2 / z ** 2), -fx * y / z,
+                               fx / z, np.zeros_like(z), -fx * x / z ** 2], axis=1)
+        J[:, 1, :] = np.stack([-fy * (1 + y ** 2 / z ** 2), fy * x * y / z ** 2, fy * x / z,
+                               np.zeros_like(z), fy / z, -fy * y / z ** 2], axis=1)
         norm = np.linalg.norm(e, axis=1) / pixel_sigma
-        w = np.where(norm <= huber_k, 1.0, huber_k / np.maximum(norm, 1e-12)) / pixel_sigma ** 2
-        H = np.einsum("n,nai,naj->ij", w, J, J)
-        g = np.einsum("n,nai,na->i", w, J, e)
+        w = np.sqrt(np.where(norm <= huber_k, 1.0, huber_k / np.maximum(norm, 1e-12))) / pixel_sigma
+        Jw = (J * w[:, None, None]).reshape(-1, 6)
+        H = Jw.T @ Jw
+        g = Jw.T @ (e * w[:, None]).reshape(-1)
         if prior:
-            r = so3_log(R_cw_prior.T @ R)  # d r / d w = R^T (to first order)
-            Jr = np.zeros((3, 6))
-            Jr[:, :3] = R.T
-            H += Jr.T @ Jr / rotation_sigma ** 2
-            g += Jr.T @ r / rotation_sigma ** 2
+            r = _log(R_cw_prior.T @ R)  # d r / d w = R^T (to first order)
+            H[:3, :3] += R @ R.T / rotation_sigma ** 2
+            g[:3] += R @ r / rotation_sigma ** 2
         try:
             step = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:
             break
-        dR = so3_exp(step[:3])
+        dR = _exp(step[:3])
         R, t = dR @ R, dR @ t + step[3:]
-        if np.linalg.norm(step) < 1e-10:
+        if np.linalg.norm(step) < 1e-9:
             break
     out = np.eye(4)
     out[:3, :3], out[:3, 3] = R, t
     return out
+
+
+def _exp(w: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))[0]
+
+
+def _log(R: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(R, dtype=np.float64))[0].reshape(3)
 
 
 def fuse_rotation(R_a: np.ndarray, sigma_a: float, R_b: np.ndarray, sigma_b: float) -> np.ndarray:
