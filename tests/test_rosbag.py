@@ -240,10 +240,12 @@ def test_run_and_eval_on_the_bag_match_the_hdf5(simulated, tmp_path, capsys):
     np.testing.assert_array_equal(trajectories[1], trajectories[0])  # the same events, to the bit
     # the ground truth is the same to 1e-16 s (the bag stamps integer nanoseconds, the HDF5 file
     # float seconds); window centres fall midway between 500 Hz poses, so that last bit can flip
-    # which neighbour a pose is matched with: the metrics agree to a few tenths of a percent
+    # which neighbour a pose is matched with: the metrics agree to a few tenths of a percent, and
+    # the rotation RPE, a fifth of a degree per window with the gyro's prior, to a hundredth of a
+    # degree (one neighbour swapped moved it by 0.005)
     assert ates[1]["matched"] == ates[0]["matched"]
     for key in ("ate_rmse", "scale", "rpe_trans_rmse", "rpe_rot_deg_rmse"):
-        assert ates[1][key] == pytest.approx(ates[0][key], rel=0.02), key
+        assert ates[1][key] == pytest.approx(ates[0][key], rel=0.02, abs=0.01 if key == "rpe_rot_deg_rmse" else 0), key
 
 
 def test_events_are_decoded_in_bounded_blocks(recorded, monkeypatch):
