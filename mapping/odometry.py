@@ -251,6 +251,7 @@ class Odometry:
         self._map_start = 0  # first keyframe of the current map (since the last LOST)
         self._tracked: list[tuple[float, np.ndarray]] = []  # the current map's tracked windows (initialisation)
         self._propagation: tuple[int, float, gtsam.PreintegratedCombinedMeasurements] | None = None
+        self._last_gyro: tuple[tuple, np.ndarray] | None = None  # ((t0, t1, bias), the gyro's rotation)
         self.keyframes: dict[int, OdoKeyframe] = {}
         self.landmarks: dict[int, np.ndarray] = {}  # track id -> world point
         self.retired: dict[int, np.ndarray] = {}  # landmarks of maps given up on LOST (their keyframes keep them)
@@ -300,8 +301,9 @@ class Odometry:
             T = self._imu_pose(t_s)
         if T is None:
             T = self._T.copy()
-            if self.inertial is not None and self._t is not None and self.inertial.covers(self._t, t_s):
-                T[:3, :3] = T[:3, :3] @ self.inertial.rotation(self._t, t_s, self.gyro_bias)
+            R = self._gyro(self._t, t_s)
+            if R is not None:
+                T[:3, :3] = T[:3, :3] @ R
         self._advance(t_s, T)
         self._prev_T = self._T.copy()  # and the velocity is forgotten
         self.counts[HELD] += 1
@@ -324,8 +326,9 @@ class Odometry:
             a = (t_s - self._t) / (self._t - self._prev_t)
             D = _inverse(self._prev_T) @ self._T  # the last step, in the camera frame
             step[:3, 3] = D[:3, 3] * a
-        if self._t is not None and self.inertial is not None and self.inertial.covers(self._t, t_s):
-            step[:3, :3] = self.inertial.rotation(self._t, t_s, self.gyro_bias)
+        R = self._gyro(self._t, t_s)
+        if R is not None:
+            step[:3, :3] = R
         elif moving:
             step[:3, :3] = cv2.Rodrigues(so3_log(D[:3, :3]) * a)[0]
         return self._T @ step
@@ -361,13 +364,24 @@ class Odometry:
         nav = pim.predict(gtsam.NavState(gtsam.Pose3(kf.T_wc), kf.velocity), make_bias(kf.bias))
         return nav.pose().matrix(), np.asarray(nav.velocity())
 
-    def _gyro_turn(self, t0_s: float | None, t1_s: float) -> tuple[np.ndarray, float] | None:
-        """``(R_01, sigma)``: the gyro's rotation from ``t0`` to ``t1`` (less the bias estimate) and
-        its sigma, where the IMU covers the step and ``rotation_prior`` is on; else None."""
+    def _gyro(self, t0_s: float | None, t1_s: float) -> np.ndarray | None:
+        """``R_01``: the gyro's rotation from ``t0`` to ``t1`` (less the bias estimate), None where
+        the IMU does not cover the step (yet). The last one is kept: a tracked window asks for its
+        step twice (the prediction, then the prior)."""
         ine = self.inertial
-        if ine is None or not ine.config.rotation_prior or t0_s is None or t1_s <= t0_s or not ine.covers(t0_s, t1_s):
+        if ine is None or t0_s is None or t1_s <= t0_s:
             return None
-        return ine.rotation(t0_s, t1_s, self.gyro_bias), ine.rotation_sigma(t0_s, t1_s)
+        key = (t0_s, t1_s, self.gyro_bias.tobytes())
+        if self._last_gyro is None or self._last_gyro[0] != key:
+            if not ine.covers(t0_s, t1_s):
+                return None
+            self._last_gyro = (key, ine.rotation(t0_s, t1_s, self.gyro_bias))
+        return self._last_gyro[1]
+
+    def _gyro_turn(self, t0_s: float | None, t1_s: float) -> tuple[np.ndarray, float] | None:
+        """``(R_01, sigma)``: :meth:`_gyro` and its sigma where ``rotation_prior`` is on; else None."""
+        R = self._gyro(t0_s, t1_s) if self.inertial is not None and self.inertial.config.rotation_prior else None
+        return None if R is None else (R, self.inertial.rotation_sigma(t0_s, t1_s))
 
     def _imu_pose(self, t_s: float) -> np.ndarray | None:
         state = self._imu_state(t_s)

@@ -15,8 +15,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .sim3 import so3_exp, so3_log
-
 
 def refine_pose(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_cw: np.ndarray,
                 R_cw_prior: np.ndarray | None = None, rotation_sigma: float = np.inf,
@@ -44,8 +42,8 @@ def refine_pose(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_cw: np.ndarray,
         H = Jw.T @ Jw
         g = Jw.T @ (e * w[:, None]).reshape(-1)
         if prior:
-            r = _log(R_cw_prior.T @ R)  # d r / d w = R^T (to first order)
-            H[:3, :3] += R @ R.T / rotation_sigma ** 2
+            r = _log(R_cw_prior.T @ R)  # d r / d w = R^T (to first order): J^T J = I
+            H[:3, :3] += np.eye(3) / rotation_sigma ** 2
             g[:3] += R @ r / rotation_sigma ** 2
         try:
             step = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
@@ -61,6 +59,8 @@ def refine_pose(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_cw: np.ndarray,
 
 
 def _exp(w: np.ndarray) -> np.ndarray:
+    """One rotation vector's matrix (``sim3.so3_exp`` is batched through scipy: for one rotation
+    per Gauss-Newton step its object creation costs more than the step's algebra)."""
     return cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))[0]
 
 
@@ -72,7 +72,7 @@ def fuse_rotation(R_a: np.ndarray, sigma_a: float, R_b: np.ndarray, sigma_b: flo
     """The information-weighted mean of two estimates of one rotation (per-axis sigmas in
     radians): ``R_a`` turned towards ``R_b`` by ``sigma_a^2 / (sigma_a^2 + sigma_b^2)`` of the way."""
     w = sigma_a ** 2 / max(sigma_a ** 2 + sigma_b ** 2, 1e-30)
-    return R_a @ so3_exp(w * so3_log(R_a.T @ R_b))
+    return R_a @ _exp(w * _log(R_a.T @ R_b))
 
 
 def _off_plane(A: np.ndarray, Rf0: np.ndarray, t: np.ndarray) -> np.ndarray:
