@@ -15,6 +15,12 @@ scale and corrected where they measure it (``mapping.densify``), or the landmark
 the network. Windows are placed as ``S_wk`` (optimised) times the odometry's keyframe-to-window
 pose.
 
+A keyframe's pointmap and its Event3R factors (the network's encoding and pairs, the
+densification) are made on a densifying thread while the loop tracks the next windows, as
+mapping runs beside tracking in PTAM. They join the map and the graph when the next keyframe
+comes, or at :meth:`FusedReconstruction.finish` (the end of the stream): at fixed points of the
+loop, so the results do not depend on the threads' timing.
+
 The world is the odometry's: the first window is the origin, and the unit is the first
 keyframe's median landmark depth (``[frontend.odometry] depth_scale``).
 """
@@ -22,6 +28,7 @@ keyframe's median landmark depth (``[frontend.odometry] depth_scale``).
 from __future__ import annotations
 
 import collections
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -75,11 +82,33 @@ class FusedConfig:
 @dataclass(frozen=True)
 class Prepared:
     """What the encoder thread makes of a window: its event frame. The network encodes only the
-    windows that become keyframes (:meth:`FusedReconstruction._encoding`), a fifth of them or
+    windows that become keyframes (:meth:`FusedReconstruction._densify`), a fifth of them or
     fewer: encoding every window ahead cost a core's time for encodings that were thrown away."""
 
     frame: np.ndarray
     imu: ImuSamples | None = None  # the IMU samples that came with the window
+
+
+@dataclass(frozen=True)
+class _Densified:
+    """A keyframe's pointmap made on the densifying thread, and what it brings to the loop."""
+
+    pts: np.ndarray  # (H, W, 3), its own frame, world units
+    conf: np.ndarray
+    encoding: Any = None  # the network's, for the next keyframes' pairs
+    net_depth: np.ndarray | None = None  # the network's depth, kept to correct again after refinement
+    relative: tuple[tuple[int, Any], ...] = ()  # (previous keyframe, Event3R's relative pose)
+
+
+def _chained(corrected: densify.CorrectedDepth, net_pts: np.ndarray, previous: np.ndarray | None
+             ) -> densify.CorrectedDepth:
+    """Without landmarks, the network's depth scaled to the previous keyframe's median depth."""
+    ref = 1.0
+    if previous is not None and np.isfinite(previous[..., 2]).any():
+        ref = float(np.nanmedian(previous[..., 2]))
+    med = float(np.nanmedian(net_pts[..., 2]))
+    s = ref / med if med > 0 else 1.0
+    return densify.CorrectedDepth(corrected.depth * s, corrected.conf, float("nan"), corrected.landmarks)
 
 
 class FusedReconstruction:
@@ -106,6 +135,8 @@ class FusedReconstruction:
         self._factors: dict[str, dict[int, float]] = {"geometric": {}, "network": {}}  # id -> noise scale at add
         self._odometry_factor: dict[int, tuple[int, int]] = {}  # keyframe k -> (previous keyframe, factor id)
         self._net_depth: dict[int, np.ndarray] = {}  # the network's depth of the latest keyframes
+        self._densifier: ThreadPoolExecutor | None = None  # makes the keyframes' pointmaps beside the loop
+        self._pending: tuple[int, Future] | None = None  # the keyframe being densified
         self._unanchored: list[tuple[int, float, np.ndarray | None]] = []  # windows before the first keyframes:
         # (index, t_s, T_wc by rotation; None when held: no events, no motion)
 
@@ -219,6 +250,9 @@ class FusedReconstruction:
         return tuple(sorted(moved))
 
     def _add_keyframe(self, k: int) -> None:
+        """Keyframe ``k``'s node and geometric factor now; its pointmap and Event3R factors on the
+        densifying thread, added when the next keyframe comes (or at :meth:`finish`)."""
+        self._settle()
         odo = self.geo.odometry.keyframes[k]
         self.keyframes[k] = odo.t_s
         prev = [p for p in sorted(self.keyframes) if p < k]
@@ -230,22 +264,53 @@ class FusedReconstruction:
             self._odometry_factor[k] = (p, self._add_factor("geometric", p, k, S, sig, robust=False))
         else:
             self.graph.add_keyframe(k, Sim3.from_pose(odo.T_wc, odo.unit))
-        pts, conf, ba_prev = self._pointmap(k, prev[-self.config.covisibility:] if prev else [])
+        uv, z = self.geo.landmarks(k, self.grid)
+        vox = self._recent.get(odo.t_s) if self.net is not None else None
+        previous = [(p, self._encodings.get(p), self.fmap.keyframe(p)[0] if self.fmap is not None and p in self.fmap
+                     else None) for p in prev[-self.config.covisibility:]]
+        if self._densifier is None:
+            self._densifier = ThreadPoolExecutor(max_workers=1, thread_name_prefix="keyframe-densify")
+        self._pending = (k, self._densifier.submit(self._densify, uv, z, vox, previous))
+
+    def _settle(self) -> None:
+        """The pending keyframe's pointmap into the map and its Event3R factors into the graph."""
+        if self._pending is None:
+            return
+        k, job = self._pending
+        self._pending = None
+        d = job.result()
+        if d.encoding is not None:  # kept for the next keyframes' pairs
+            self._encodings[k] = d.encoding
+            for old in sorted(self._encodings)[: -self.config.covisibility - 1]:
+                del self._encodings[old]
+        if d.net_depth is not None:  # kept while the bundle adjustment may still refine the landmarks
+            self._net_depth[k] = d.net_depth
+            for old in sorted(self._net_depth)[: -self.geo.config.odometry.window - 1]:
+                del self._net_depth[old]
         if self.fmap is None:
-            depth = np.nanmedian(pts[..., 2]) if np.isfinite(pts[..., 2]).any() else 1.0
+            depth = np.nanmedian(d.pts[..., 2]) if np.isfinite(d.pts[..., 2]).any() else 1.0
             voxel = self.config.voxel_fraction * (float(depth) if np.isfinite(depth) and depth > 0 else 1.0)
             self.fmap = FusionMap(FusionConfig(**{**self.config.fusion.__dict__, "voxel_size": voxel}))
-        self.fmap.add_keyframe(k, pts, conf, self.graph.pose(k))
-        for p, (ab, ba) in ba_prev.items():  # Event3R factors to the previous keyframes
-            try:
-                rel = self.net.relative(ab, ba, self.fmap.keyframe(p)[0], pts)
-            except ValueError:
-                continue
+        self.fmap.add_keyframe(k, d.pts, d.conf, self.graph.pose(k))
+        for p, rel in d.relative:
             self._add_factor("network", p, k, rel.S, rel.sigmas, robust=True)
+
+    def finish(self) -> None:
+        """The end of the stream: the last keyframe's pointmap and factors in, the graph optimised
+        with them, the densifying thread released."""
+        if self._pending is None:
+            return
+        self._settle()
+        self._densifier.shutdown()
+        self._densifier = None
+        moved = self.graph.update()
+        if moved and self.fmap is not None:
+            self.fmap.set_poses({k: self.graph.pose(k) for k in moved if k in self.fmap})
 
     def _align(self, G: Sim3) -> None:
         """The odometry mapped its world by ``G`` (metric and gravity-aligned with the IMU): so do
         the graph and the map, whose voxels keep their size relative to the scene."""
+        self._settle()  # the pending keyframe's pointmap joins the map before it is rebuilt
         self.graph.transform(G)
         if self.fmap is None:
             return
@@ -255,30 +320,36 @@ class FusedReconstruction:
             pts, conf, _ = old.keyframe(kf)
             self.fmap.add_keyframe(kf, pts, conf, self.graph.pose(kf))
 
-    def _pointmap(self, k: int, previous: list[int]) -> tuple[np.ndarray, np.ndarray, dict]:
-        """Keyframe ``k``'s stored pointmap (its frame, world units) and the pairs with ``previous``."""
+    def _densify(self, uv: np.ndarray, z: np.ndarray, vox: np.ndarray | None,
+                 previous: list[tuple[int, Any, np.ndarray | None]]) -> _Densified:
+        """A keyframe's pointmap (its frame, world units) from its landmarks ``uv``, ``z`` on the
+        grid and, with ``vox``, the network's depth; Event3R's relative poses to the ``previous``
+        keyframes ``(id, encoding, pointmap)``. Runs on the densifying thread: reads no state
+        that the loop changes."""
         W, H = self.size
-        uv, z = self.geo.landmarks(k, self.grid)
-        enc = self._encoding(k)
-        pairs: dict[int, tuple[geometry.PairOutput, geometry.PairOutput]] = {}
-        if enc is None:
-            return (*densify.to_pointmap(densify.landmark_depth((H, W), uv, z, self.config.densify), self.K), pairs)
-        for p in previous:
-            enc_p = self._encodings.get(p)
-            if enc_p is not None:
-                pairs[p] = self.net.pair(enc_p, enc)
+        if vox is None:
+            return _Densified(*densify.to_pointmap(densify.landmark_depth((H, W), uv, z, self.config.densify), self.K))
+        enc = self.net.encode(vox)
+        pairs = {p: self.net.pair(enc_p, enc) for p, enc_p, _ in previous if enc_p is not None}
         if pairs:
             net_pts = pairs[max(pairs)][1].pts1  # order (k, latest p): k's points in k's frame
         else:
             net_pts = self.net.pair(enc, enc)[0].pts1
         corrected = densify.correct_depth(net_pts[..., 2], uv, z, self.config.densify)
-        if not np.isfinite(corrected.scale):  # too few landmarks: chain the scale from the previous keyframe
-            corrected = self._chained(corrected, net_pts, previous)
-        else:  # kept while the bundle adjustment may still refine the landmarks
-            self._net_depth[k] = net_pts[..., 2].astype(np.float32)
-            for old in sorted(self._net_depth)[: -self.geo.config.odometry.window - 1]:
-                del self._net_depth[old]
-        return (*densify.to_pointmap(corrected, self.K), pairs)
+        net_depth = None
+        if np.isfinite(corrected.scale):
+            net_depth = net_pts[..., 2].astype(np.float32)
+        else:  # too few landmarks: chain the scale from the previous keyframe
+            corrected = _chained(corrected, net_pts, previous[-1][2] if previous else None)
+        pts, conf = densify.to_pointmap(corrected, self.K)
+        relative = []
+        for p, _, pts_p in previous:
+            if p in pairs and pts_p is not None:
+                try:
+                    relative.append((p, self.net.relative(*pairs[p], pts_p, pts)))
+                except ValueError:
+                    continue
+        return _Densified(pts, conf, enc, net_depth, tuple(relative))
 
     def _restore(self, k: int) -> None:
         """Keyframe ``k``'s stored pointmap again from its landmarks as the bundle adjustment left
@@ -298,31 +369,6 @@ class FusedReconstruction:
         pts, conf = densify.to_pointmap(corrected, self.K)
         self.fmap.remove_keyframe(k)
         self.fmap.add_keyframe(k, pts, conf, self.graph.pose(k))
-
-    def _chained(self, corrected: densify.CorrectedDepth, net_pts: np.ndarray, previous: list[int]
-                 ) -> densify.CorrectedDepth:
-        """Without landmarks, scale the network's depth to the previous keyframe's median depth."""
-        ref = 1.0
-        if previous and self.fmap is not None and previous[-1] in self.fmap:
-            z = self.fmap.keyframe(previous[-1])[0][..., 2]
-            ref = float(np.nanmedian(z)) if np.isfinite(z).any() else 1.0
-        med = float(np.nanmedian(net_pts[..., 2]))
-        s = ref / med if med > 0 else 1.0
-        return densify.CorrectedDepth(corrected.depth * s, corrected.conf, float("nan"), corrected.landmarks)
-
-    def _encoding(self, k: int) -> Any | None:
-        """Keyframe ``k``'s encoding (from the recent windows), kept for the next keyframes' pairs."""
-        if self.net is None:
-            return None
-        t = self.keyframes[k]
-        vox = self._recent.get(t)
-        if vox is None:
-            return None
-        enc = self.net.encode(vox)
-        self._encodings[k] = enc
-        for old in sorted(self._encodings)[: -self.config.covisibility - 1]:
-            del self._encodings[old]
-        return enc
 
     # --- factors and weights --------------------------------------------------------------
 

@@ -322,6 +322,9 @@ class Reconstruction:
     def _descriptor(self, enc) -> np.ndarray:
         return np.asarray(self.model.descriptor(enc).cpu().numpy()[0], dtype=np.float32)
 
+    def finish(self) -> None:
+        """The end of the stream: this loop defers nothing."""
+
     # --- results ---------------------------------------------------------------------------
 
     def keyframe_states(self) -> list[tuple[int, float, Sim3, np.ndarray, np.ndarray]]:

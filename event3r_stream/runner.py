@@ -229,6 +229,8 @@ class Runner:
             with interrupts.deferred():  # a second Ctrl-C exits once the files and the final status are out
                 blas.restore_original_limits()
                 self.stop.set()
+                with self.lock:  # the reconstruction's deferred work (the last keyframe's pointmap) in
+                    self.recon.finish()
                 summary = self.flush()
                 if self.publisher is not None:
                     self._publish_delta()  # the map's last changes (deltas go out every delta_every windows)

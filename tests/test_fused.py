@@ -49,7 +49,7 @@ def model(truth: np.ndarray, wrong: bool = False) -> fs.RoomPairModel:
 def run_loop(mode: str, windows, truth, wrong: bool = False, frames: dict | None = None):
     """The loop ``[frontend] mode`` builds, over ``windows``; a window's "voxel grid" carries its
     index for the oracle. ``frames[k]`` replaces window k's event frame. Returns the window poses
-    and the loop."""
+    and the loop, finished."""
     predictor = model(truth, wrong)
     cfg = {"frontend": {"mode": mode}, "tracking": {"min_conf": 1.0}}
     _, recon = build_reconstruction(cfg, fs.event_camera(), predictor)
@@ -60,6 +60,7 @@ def run_loop(mode: str, windows, truth, wrong: bool = False, frames: dict | None
         if frames and k in frames:
             prepared = type(prepared)(frames[k])
         poses.append(recon.step(vox, w.t_ref_s, k, prepared))
+    recon.finish()
     return poses, recon
 
 

@@ -157,6 +157,7 @@ def test_encoding_ahead_on_its_own_thread_gives_the_poses_of_the_plain_loop(sequ
         for w in fresh.windower.windows(rec.chunks(), rec.time_range()[1] + 1):
             vox = fresh.voxelizer(w.events, w.t0_us, w.dt_us)
             poses.append(plain.step(vox, w.t_ref_s, w.index, encoded=plain.encode(vox, w)))
+        plain.finish()  # as the runner does at the end of its stream
     rows = outputs.read_trajectory(tmp_path / "threads" / "trajectory.tum")
     assert len(rows) == len(poses) == summary["windows"] == 15
     streamed = np.array([tum_rows([p.t_s], p.T_wc)[0] for p in poses])  # as written: on the final keyframes
@@ -181,6 +182,51 @@ def test_an_error_on_the_encoder_thread_ends_the_run_with_it_and_keeps_the_outpu
         with pytest.raises(RuntimeError, match="window 5"):
             runner.run(rec.chunks(), rec.time_range()[1] + 1)
     assert len(outputs.read_trajectory(tmp_path / "fail" / "trajectory.tum")) == 4  # the windows before it
+
+
+def run_with_network_encode(sequence, checkpoint, out: Path, encode_as):
+    """A default run whose network encodes a keyframe's voxels by ``encode_as(encode, vox)``;
+    returns the runner (its error, if any, raised)."""
+    predictor = Predictor.from_checkpoint(checkpoint, device="cpu")
+    with open_recording(sequence) as rec:
+        runner = build_runner(load_config("pipeline", "default"), rec.camera, out, live=False, predictor=predictor)
+        encode = runner.recon.net.encode
+        runner.recon.net.encode = lambda vox: encode_as(encode, vox)
+        runner.run(rec.chunks(), rec.time_range()[1] + 1)
+    return runner
+
+
+def test_keyframes_are_densified_beside_the_loop_and_the_last_one_reaches_the_files(sequence, checkpoint, tmp_path):
+    threads = []
+
+    def recorded(encode, vox):
+        threads.append(threading.current_thread().name)
+        return encode(vox)
+
+    runner = run_with_network_encode(sequence, checkpoint, tmp_path / "run", recorded)
+    keyframes = sorted(runner.recon.keyframes)
+    assert len(keyframes) >= 2 and len(threads) == len(keyframes)
+    assert all(name.startswith("keyframe-densify") for name in threads)  # not the loop's (main) thread
+    with h5py.File(tmp_path / "run" / outputs.KEYFRAMES) as f:
+        assert len(f["t"]) == len(keyframes)  # the last keyframe too, densified after the stream ended
+        assert (f["depth"][-1] > 0).any()
+
+
+def test_an_error_on_the_densifying_thread_ends_the_run_with_it_and_keeps_the_outputs(sequence, checkpoint, tmp_path):
+    calls = []
+
+    def failing(encode, vox):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("network broke on the second keyframe")
+        return encode(vox)
+
+    with pytest.raises(RuntimeError, match="second keyframe"):
+        run_with_network_encode(sequence, checkpoint, tmp_path / "fail", failing)
+    rows = outputs.read_trajectory(tmp_path / "fail" / "trajectory.tum")
+    assert 0 < len(rows) < 15  # the windows up to the keyframe after the failing one
+    with h5py.File(tmp_path / "fail" / outputs.KEYFRAMES) as f:
+        assert len(f["t"]) == 1  # the first keyframe, densified before the failure
 
 
 def test_numpy_blas_runs_on_one_thread_during_a_run_only(sequence, checkpoint, tmp_path):
