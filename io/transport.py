@@ -13,7 +13,8 @@ Key layout (ARCHITECTURE.md, contract), all payloads in the wire format of :mod:
 
 Publishing never blocks the caller: :class:`RunPublisher` encodes in the caller's thread (which
 also snapshots the arrays) and hands the bytes to one sender thread through a bounded queue that
-drops the oldest item when full; the zenoh publishers use ``CongestionControl.DROP``.
+drops the oldest item when full; the zenoh publishers use ``CongestionControl.DROP``, but for the
+poses (``BLOCK``: small, and a listener must end with every window's final pose).
 """
 
 from __future__ import annotations
@@ -240,7 +241,10 @@ class RunPublisher:
         self._heartbeat_s = heartbeat_s
         self._ros2 = ros2
         opts = dict(congestion_control=zenoh.CongestionControl.DROP, encoding=ENCODING)
-        self._pose_pub = session.declare_publisher(self.keys.pose, **opts)
+        # every pose counts (the run ends by re-sending those the optimisation moved) and they are
+        # small: BLOCK, which holds the sender thread only (behind a large map delta), never the caller
+        self._pose_pub = session.declare_publisher(self.keys.pose, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                   encoding=ENCODING)
         self._delta_pub = session.declare_publisher(self.keys.map_delta, **opts)
         self._status_pub = session.declare_publisher(self.keys.status, **opts)
         self._token = session.liveliness().declare_token(self.keys.status)

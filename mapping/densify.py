@@ -1,13 +1,22 @@
 """Keyframe depth from two sources: triangulated landmarks where they are, a network's dense depth
-between them (CNN-SLAM style: geometry where it speaks, the network where it is silent).
+between them (CNN-SLAM style: geometry where it speaks, the network where it is silent), each
+weighted by how well it measures.
 
 Landmarks arrive as pixels on the keyframe's depth grid with their depth. The network's depth is
 first brought to the landmarks' scale (the median ratio: one scale per keyframe, which is how the
-two sources agree), then corrected per pixel: the log-depth residuals at the landmarks are
-spread by a Gaussian kernel and mixed with the network's own depth by weight, so a pixel near
-many landmarks takes their depth and one far from all keeps the scaled network depth. The
-confidence says how much measures a pixel: ``1 + `` the kernel weight of the landmarks around it
-(1 where only the network speaks, higher where geometry does; 0 where neither does).
+two sources agree). Then, in log depth, each pixel fuses two estimates by their precision:
+
+* the landmarks around it, spread by a Gaussian kernel: their kernel weight ``w`` (about the
+  number of landmarks within the kernel) over a landmark's error ``landmark_sigma``;
+* the network's depth, with the error it shows on this keyframe: the robust spread of its
+  residuals at the landmarks, less the landmarks' own (``min_network_sigma`` at least).
+
+So a weak network (its depth no better than the landmarks' spread) leaves the pixels near
+landmarks to them and speaks little elsewhere, and a strong one (an oracle's residuals are the
+landmarks' noise) gives the whole keyframe its depth. A pixel whose fused error is no better
+than a constant depth's (the landmarks' log-depth spread) is not measured: NaN, confidence 0.
+The confidence is ``1 + `` the pixel's precision in landmarks (``w + (landmark_sigma /
+network sigma)^2``).
 """
 
 from __future__ import annotations
@@ -25,7 +34,8 @@ class DensifyConfig:
     """How landmarks correct a dense depth map."""
 
     sigma_px: float = 6.0  # kernel width on the depth grid (pixels)
-    prior_weight: float = 0.5  # the network's weight at a pixel, against the landmarks' kernel weight
+    landmark_sigma: float = 0.05  # a landmark's log-depth error
+    min_network_sigma: float = 0.01  # the network's log-depth error is learned per keyframe, at least this
     min_landmarks: int = 5  # fewer: the keyframe's scale cannot be measured
     min_weight: float = 0.5  # landmarks alone give a pixel depth where their kernel weight reaches this
     max_deviation: float = 4.0  # landmarks further than this many robust sigmas from the median log depth are dropped
@@ -39,6 +49,7 @@ class CorrectedDepth:
     conf: np.ndarray  # (H, W), 0 where nothing measures
     scale: float  # landmark depth / network depth (NaN when it could not be measured)
     landmarks: int
+    network_sigma: float = float("nan")  # the network's log-depth error on this keyframe (NaN: not measured)
 
 
 def _splat(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -66,15 +77,27 @@ def _plausible(z: np.ndarray, config: DensifyConfig) -> np.ndarray:
     return ok & (np.abs(logz - med) <= config.max_deviation * sigma)
 
 
+def _robust_sigma(x: np.ndarray) -> float:
+    """1.4826 times the median absolute deviation: a standard deviation that outliers do not move."""
+    return 1.4826 * float(np.median(np.abs(x - np.median(x))))
+
+
+def _kernel_sums(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray, sigma_px: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian-kernel weight of the points around each pixel (1 at a point's own pixel) and the
+    same sum of their ``values``."""
+    total, count = _splat(shape, uv, values)
+    norm = 2 * np.pi * sigma_px * sigma_px
+    return (gaussian_filter(count, sigma_px, mode="constant") * norm,
+            gaussian_filter(total, sigma_px, mode="constant") * norm)
+
+
 def landmark_depth(shape: tuple[int, int], uv: np.ndarray, z: np.ndarray, config: DensifyConfig = DensifyConfig()
                    ) -> CorrectedDepth:
     """Semi-dense depth from landmarks alone: the kernel-weighted (log) depth of the landmarks
     around each pixel, where their weight passes ``min_weight``; nothing elsewhere."""
     keep = _plausible(z, config)
-    total, count = _splat(shape, uv[keep], np.log(z[keep]))
-    s = config.sigma_px
-    w = gaussian_filter(count, s, mode="constant") * (2 * np.pi * s * s)
-    r = gaussian_filter(total, s, mode="constant") * (2 * np.pi * s * s)
+    w, r = _kernel_sums(shape, uv[keep], np.log(z[keep]), config.sigma_px)
     ok = w >= config.min_weight
     depth = np.where(ok, np.exp(r / np.where(ok, w, 1.0)), np.nan)
     return CorrectedDepth(depth, np.where(ok, 1.0 + w, 0.0), float("nan"), int(keep.sum()))
@@ -97,14 +120,22 @@ def correct_depth(net_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, config: 
     if keep.sum() < config.min_landmarks:
         return CorrectedDepth(net, ones, float("nan"), int(keep.sum()))
     scale = float(np.median(z[keep] / at[keep]))
-    residual = np.log(z[keep] / (scale * at[keep]))
-    total, count = _splat((H, W), uv[keep], residual)
-    s = config.sigma_px
-    w = gaussian_filter(count, s, mode="constant") * (2 * np.pi * s * s)  # landmarks' kernel weight per pixel
-    r = gaussian_filter(total, s, mode="constant") * (2 * np.pi * s * s)
-    correction = r / (w + config.prior_weight)
-    depth = scale * net * np.exp(correction)
-    return CorrectedDepth(depth, np.where(np.isfinite(depth), 1.0 + w, 0.0), scale, int(keep.sum()))
+    log_z = np.log(z[keep])
+    sl = config.landmark_sigma
+    residual = log_z - np.log(scale * at[keep])  # its variance: the network's error and the landmarks'
+    sn = float(np.sqrt(max(_robust_sigma(residual) ** 2 - sl**2, config.min_network_sigma**2)))
+    w, w_log_z = _kernel_sums((H, W), uv[keep], log_z, config.sigma_px)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        landmarks = np.where(w > 0, w_log_z / np.where(w > 0, w, 1.0), 0.0)
+        network = np.log(scale * net)
+        prec_net = np.where(np.isfinite(network), 1.0 / sn**2, 0.0)
+        precision = w / sl**2 + prec_net
+        fused = (w / sl**2 * landmarks + prec_net * np.nan_to_num(network)) / precision
+    constant_sigma = max(_robust_sigma(log_z), sl)  # a constant depth's error on this keyframe
+    ok = precision >= 1.0 / constant_sigma**2
+    depth = np.where(ok, np.exp(np.where(ok, fused, 0.0)), np.nan)
+    conf = np.where(ok, 1.0 + sl**2 * precision, 0.0)
+    return CorrectedDepth(depth, conf, scale, int(keep.sum()), sn)
 
 
 def to_pointmap(corrected: CorrectedDepth, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

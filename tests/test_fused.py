@@ -331,32 +331,37 @@ def depth_scene(seed: int = 0, n_landmarks: int = 80):
     return truth, net, uv, z, bump
 
 
-def test_correct_depth_brings_the_network_to_the_landmarks_scale_and_shape():
-    """``densify.correct_depth``: the network's depth (wrong scale, a wrong bump) is brought to the
-    landmarks' scale (the median ratio) and, near the landmarks, corrected towards their depth:
-    there it beats both the network depth and the merely rescaled one; far from every landmark
-    it keeps the rescaled network depth; confidence is 1 + the landmarks' kernel weight."""
+def test_correct_depth_brings_the_network_to_the_landmarks_scale_and_weighs_it_by_its_error():
+    """``densify.correct_depth``: the network's depth is brought to the landmarks' scale (the
+    median ratio) and fused with them by precision, its error learned from its residuals at the
+    landmarks. A network right but for its scale and a bump is trusted: dense, the landmarks'
+    depth near them, the rescaled network far from them. A network whose depth is noise (50%) is
+    not: the landmarks' depth near them, nothing where it alone would speak; its learned error is
+    the noise's."""
     truth, net, uv, z, bump = depth_scene()
-    out = densify.correct_depth(net, uv, z)
-    assert out.landmarks == len(z)
-    assert out.scale == pytest.approx(1 / 0.4, rel=0.05)
     rel = lambda d: np.abs(d / truth - 1)  # noqa: E731
     H, W = truth.shape
     v, u = np.mgrid[0:H, 0:W]
     dist = np.min(np.hypot(u[..., None] - uv[:, 0], v[..., None] - uv[:, 1]), axis=-1)
-    near = dist < 2.0
-    # near landmarks: at their depth (1% noise), where the network is 60% off
-    assert np.median(rel(out.depth)[near]) < 0.02 and rel(net)[near].min() > 0.5
-    # where the network's shape is wrong (the bump), the landmarks correct it
-    in_bump = bump > 0.1
-    assert (near & in_bump).sum() > 3
-    assert np.median(rel(out.depth)[near & in_bump]) < 0.6 * np.median(rel(out.scale * net)[near & in_bump])
-    assert np.median(rel(out.depth)[in_bump]) < 0.6 * np.median(rel(out.scale * net)[in_bump])
-    # far from every landmark the rescaled network depth is kept
-    far = dist > 2 * densify.DensifyConfig().sigma_px
+    near, far = dist < 2.0, dist > 2 * densify.DensifyConfig().sigma_px
     assert far.any()
-    np.testing.assert_allclose(out.depth[far], out.scale * net[far], rtol=0.03)
-    assert np.all(out.conf >= 1.0) and out.conf[near].mean() > out.conf[far].mean() + 1
+
+    good = densify.correct_depth(net, uv, z)
+    assert good.landmarks == len(z)
+    assert good.scale == pytest.approx(1 / 0.4, rel=0.05)
+    assert good.network_sigma < 0.03
+    assert np.all(good.conf >= 1.0) and good.conf[near].mean() > good.conf[far].mean() + 1  # dense
+    assert np.median(rel(good.depth)[near]) < 0.02 and rel(net)[near].min() > 0.5
+    np.testing.assert_allclose(good.depth[far], good.scale * net[far], rtol=0.03)
+    in_bump = bump > 0.1  # the landmarks pull the bump towards their depth
+    assert np.median(rel(good.depth)[near & in_bump]) < 0.9 * np.median(rel(good.scale * net)[near & in_bump])
+
+    noise = np.exp(0.5 * np.random.default_rng(1).normal(size=truth.shape))
+    bad = densify.correct_depth(0.4 * truth * noise, uv, z)
+    assert bad.network_sigma == pytest.approx(0.5, rel=0.15)
+    assert np.median(rel(bad.depth)[near]) < 0.03 and np.median(rel(bad.scale * 0.4 * truth * noise)[near]) > 0.2
+    alone = dist > 3 * densify.DensifyConfig().sigma_px  # the network alone: no better than a constant
+    assert alone.sum() > 20 and np.all(bad.conf[alone] == 0) and np.isnan(bad.depth[alone]).all()
 
 
 def test_a_landmark_triangulated_near_infinity_does_not_paint_its_region():

@@ -260,7 +260,10 @@ def test_late_subscriber_gets_the_whole_map_and_trajectory_over_zenoh(sequence, 
         assert joined["map_points"] > 0
         worker.join(timeout=120)
         assert result["rc"] == 0
-        assert wait_until(lambda: len(listener.trajectory()) == 15, timeout=10)
+        # the run ends by re-sending the poses the optimisation moved, after its last map delta: the
+        # listener has them once it heard the end and applied everything (a large delta takes a while)
+        assert wait_until(lambda: listener.finished and listener.wait_idle() and len(listener.trajectory()) == 15,
+                          timeout=10)
         np.testing.assert_allclose(listener.trajectory(), outputs.read_trajectory(out / "trajectory.tum"), atol=1e-6)
         # deltas go out every [run] delta_every windows and once more at the end: the listener's
         # map is the one written, to the last window (15 windows: not a multiple of 4)
