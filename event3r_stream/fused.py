@@ -98,6 +98,7 @@ class _Densified:
     encoding: Any = None  # the network's, for the next keyframes' pairs
     net_depth: np.ndarray | None = None  # the network's depth, kept to correct again after refinement
     relative: tuple[tuple[int, Any], ...] = ()  # (previous keyframe, Event3R's relative pose)
+    network_sigma: float = float("nan")  # the network's log-depth error learned against the landmarks
 
 
 def _chained(corrected: densify.CorrectedDepth, net_pts: np.ndarray, previous: np.ndarray | None
@@ -135,6 +136,7 @@ class FusedReconstruction:
         self._factors: dict[str, dict[int, float]] = {"geometric": {}, "network": {}}  # id -> noise scale at add
         self._odometry_factor: dict[int, tuple[int, int]] = {}  # keyframe k -> (previous keyframe, factor id)
         self._net_depth: dict[int, np.ndarray] = {}  # the network's depth of the latest keyframes
+        self._depth_sigma: dict[int, float] = {}  # keyframe -> the network's log-depth error there
         self._densifier: ThreadPoolExecutor | None = None  # makes the keyframes' pointmaps beside the loop
         self._pending: tuple[int, Future] | None = None  # the keyframe being densified
         self._unanchored: list[tuple[int, float, np.ndarray | None]] = []  # windows before the first keyframes:
@@ -283,6 +285,8 @@ class FusedReconstruction:
             self._encodings[k] = d.encoding
             for old in sorted(self._encodings)[: -self.config.covisibility - 1]:
                 del self._encodings[old]
+        if np.isfinite(d.network_sigma):
+            self._depth_sigma[k] = d.network_sigma
         if d.net_depth is not None:  # kept while the bundle adjustment may still refine the landmarks
             self._net_depth[k] = d.net_depth
             for old in sorted(self._net_depth)[: -self.geo.config.odometry.window - 1]:
@@ -349,7 +353,7 @@ class FusedReconstruction:
                     relative.append((p, self.net.relative(*pairs[p], pts_p, pts)))
                 except ValueError:
                     continue
-        return _Densified(pts, conf, enc, net_depth, tuple(relative))
+        return _Densified(pts, conf, enc, net_depth, tuple(relative), corrected.network_sigma)
 
     def _restore(self, k: int) -> None:
         """Keyframe ``k``'s stored pointmap again from its landmarks as the bundle adjustment left
@@ -364,6 +368,7 @@ class FusedReconstruction:
             corrected = densify.correct_depth(self._net_depth[k], uv, z, self.config.densify)
             if not np.isfinite(corrected.scale):
                 return
+            self._depth_sigma[k] = corrected.network_sigma
         else:
             return
         pts, conf = densify.to_pointmap(corrected, self.K)
@@ -425,8 +430,16 @@ class FusedReconstruction:
         return self.graph.poses()
 
     def summary(self) -> dict[str, Any]:
-        """What the run's summary reports about the sources: their counts and learned noise scales."""
+        """What the run's summary reports about the sources: their counts, learned noise scales and
+        the network's learned depth error."""
         odo = self.geo.odometry
         sources = ["events"] + (["imu"] if odo.vi is not None else []) + (["network"] if self.net is not None else [])
         return {"mode": self.config.mode, "sources": sources, "odometry": odo.summary(),
-                "tracker": dict(self.geo.tracker.stats), "noise_scale": self.weights.summary()}
+                "tracker": dict(self.geo.tracker.stats), "noise_scale": self.weights.summary(),
+                "network_depth_sigma": self._network_depth_sigma()}
+
+    def _network_depth_sigma(self) -> float | None:
+        """The network's log-depth error against the landmarks, median over the keyframes (None
+        without the network, or before a keyframe measured it)."""
+        values = list(self._depth_sigma.values())
+        return round(float(np.median(values)), 4) if values else None

@@ -184,8 +184,9 @@ def test_an_oracle_network_is_trusted_more_than_a_wrong_one():
     """With the network on (mode "both"), each new keyframe gets Event3R factors to the previous
     ``covisibility`` keyframes. An oracle's factors agree with the geometry: their learned noise
     scale is small, far smaller than a wrong network's (whose residuals are many times its stated
-    sigmas), and the trajectory from the first keyframe on stays under 1% of the path length,
-    the stored keyframe depth on the room's walls."""
+    sigmas), its depth's learned error is the floor where the wrong one's is not, the trajectory
+    from the first keyframe on stays under 1% of the path length, the stored keyframe depth on the
+    room's walls."""
     scene, _ = fs.room_event_scene()
     oracle_poses, oracle = room_run("both")
     wrong_poses, wrong = room_run("both", wrong=True)
@@ -199,6 +200,10 @@ def test_an_oracle_network_is_trusted_more_than_a_wrong_one():
     m = from_first_keyframe(oracle_poses, scene.truth)
     assert m["ate_rmse"] < 0.01 * m["path_length"], m
     assert oracle.summary()["noise_scale"]["network"] == pytest.approx(s_oracle, abs=1e-4)
+    # and the depth: the oracle's matches the landmarks (its learned error is the floor), the wrong one's does not
+    floor = densify.DensifyConfig().min_network_sigma
+    assert oracle.summary()["network_depth_sigma"] == pytest.approx(floor)
+    assert wrong.summary()["network_depth_sigma"] > 3 * floor
     # the keyframe depth (Event3R's, brought to the landmarks' scale) is the room's, up to the
     # trajectory's one global scale, and dense
     assert_keyframe_depth(oracle.keyframe_states(), scene, m["scale"], coverage=0.9, error=0.03)
