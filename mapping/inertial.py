@@ -44,6 +44,7 @@ class InertialConfig:
     refine_keyframes: int = 10  # after it, the whole map is adjusted at each of this many keyframes
     max_gravity_error: float = 0.2  # the unconstrained gravity's norm within this share of 9.81
     max_scale_error: float = 0.1  # the scale's standard error must be under this share of it
+    init_agreement: float = 0.05  # accepted once two tries in a row agree on the scale within this share
     max_acc_bias: float = 1.5  # an accelerometer bias found larger (m/s^2): too little excitation yet
     max_gap_s: float = 0.05  # a longer stretch without samples breaks preintegration
     rest_gyro: float = 0.03  # at rest (a held window keeps its pose): mean gyro rate under this (rad/s)

@@ -249,6 +249,7 @@ class Odometry:
         self.inertial = inertial
         self.vi: dict | None = None  # the visual-inertial initialisation's figures, once made
         self._map_start = 0  # first keyframe of the current map (since the last LOST)
+        self._vi_try: tuple[int, float | None] = (-1, None)  # the last initialisation try: (map, its scale)
         self._tracked: list[tuple[float, np.ndarray]] = []  # the current map's tracked windows (initialisation)
         self._propagation: tuple[int, float, gtsam.PreintegratedCombinedMeasurements] | None = None
         self._last_gyro: tuple[tuple, np.ndarray] | None = None  # ((t0, t1, bias), the gyro's rotation)
@@ -401,8 +402,10 @@ class Odometry:
         if len(ids) < 2 or len(frames) < ic.init_frames or frames[-1][0] - frames[0][0] < ic.init_min_span_s:
             return None
         init = initialise(self.inertial, list(range(len(frames))), [t for t, _, _ in frames], [T for _, T, _ in frames])
-        if init is None:
-            return None
+        previous, self._vi_try = self._vi_try, (self._map_start, init.scale if init is not None else None)
+        if init is None or previous[0] != self._map_start or previous[1] is None \
+                or abs(init.scale / previous[1] - 1.0) > ic.init_agreement:
+            return None  # the scale is trusted once a try with one more keyframe confirms it
         G = Sim3(init.R, np.zeros(3), init.scale)
         self._map_world(G)
         for i, (_, _, k) in enumerate(frames):

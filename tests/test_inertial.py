@@ -106,12 +106,13 @@ def test_a_gap_in_the_samples_is_not_covered():
     assert inertial.covers(1.05, 1.9)
 
 
-def _odometry_run(samples: ImuSamples | None, duration: float = 7.0, blank: tuple[float, float] = (0.0, 0.0)):
+def _odometry_run(samples: ImuSamples | None, duration: float = 7.0, blank: tuple[float, float] = (0.0, 0.0),
+                  config: InertialConfig = InertialConfig()):
     """The odometry over tracks of the wall seen from the circle (20 windows a second), fed the
     IMU window by window; windows inside ``blank`` have no tracks. Returns it, times, estimate, truth."""
     rng = np.random.default_rng(1)
     X = motion.wall()
-    odo = Odometry(K, inertial=None if samples is None else Inertial())
+    odo = Odometry(K, inertial=None if samples is None else Inertial(config=config))
     times = np.arange(0.05, duration, 0.05)
     est, truth, fed = [], [], 0
     for t in times:
@@ -147,6 +148,32 @@ def test_visual_inertial_odometry_is_metric_and_gravity_aligned():
     np.testing.assert_allclose(bias[:3], BIAS[:3], atol=0.05)
     summary = odo.summary()["inertial"]
     assert summary["initialised"] and len(summary["bias_acc"]) == 3
+
+
+def test_the_initialisation_waits_for_a_second_try_to_confirm_its_scale(monkeypatch):
+    """A try's scale standard error can be small and its scale wrong (the demo's, one run in three:
+    8.6 % stated, 48 % off): the odometry takes the initialisation only from a try that agrees
+    with the one before it, on the same map, within ``init_agreement``; none when no two agree."""
+    import event3r_stream.mapping.odometry as odometry
+
+    tries = []
+
+    def recorded(inertial, ids, times, T_wc):
+        init = initialise(inertial, ids, times, T_wc)
+        tries.append((times[-1], None if init is None else init.scale))
+        return init
+
+    monkeypatch.setattr(odometry, "initialise", recorded)
+    samples = motion.imu(7.2, bias=BIAS, noise=ImuNoise())
+    odo, *_ = _odometry_run(samples)
+    assert odo.vi is not None
+    passed = [i for i, (_, s) in enumerate(tries) if s is not None]
+    first = next(i for i in passed if i - 1 in passed and abs(tries[i][1] / tries[i - 1][1] - 1) <= 0.05)
+    assert odo.vi["t_s"] == pytest.approx(tries[first][0]) and odo.vi["scale"] == tries[first][1]
+    assert tries[passed[0]][0] < odo.vi["t_s"]  # the first try that passed was not taken alone
+    tries.clear()
+    never, *_ = _odometry_run(samples, config=InertialConfig(init_agreement=0.0))
+    assert never.vi is None and sum(s is not None for _, s in tries) >= 2
 
 
 def test_noise_ten_times_the_configured_one_does_not_break_tracking():
