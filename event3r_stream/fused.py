@@ -371,9 +371,7 @@ class FusedReconstruction:
             self._depth_sigma[k] = corrected.network_sigma
         else:
             return
-        pts, conf = densify.to_pointmap(corrected, self.K)
-        self.fmap.remove_keyframe(k)
-        self.fmap.add_keyframe(k, pts, conf, self.graph.pose(k))
+        self.fmap.replace_keyframe(k, *densify.to_pointmap(corrected, self.K), self.graph.pose(k))
 
     # --- factors and weights --------------------------------------------------------------
 

@@ -400,6 +400,16 @@ class FusionMap:
         self._commit([(old, new)], add_first=True)
         self._keyframes[kf] = new
 
+    def replace_keyframe(self, kf: int, pts: np.ndarray, conf: np.ndarray, pose: Sim3) -> None:
+        """A keyframe's pointmap (own frame) replaced, e.g. densified again after its landmarks
+        were refined, and fused at ``pose``: one version, the new points added before the old are
+        taken out, since most stay in their cells (see ``_commit``'s ``add_first``)."""
+        old = self._keyframes[kf]
+        pts, conf = self._checked(pts, conf)
+        new = self._keyframe(pts.copy(), conf.copy(), pose)
+        self._commit([(old, new)], add_first=True)
+        self._keyframes[kf] = new
+
     def remove_keyframe(self, kf: int) -> None:
         """Take a keyframe and its contribution out of the map."""
         self._commit([(self._keyframes.pop(kf), None)])

@@ -140,6 +140,27 @@ def test_deltas_replay_to_the_same_map() -> None:
     assert fmap.delta(fmap.version).keys.size == 0
 
 
+def test_a_replaced_keyframe_is_fused_as_if_it_had_been_added_so() -> None:
+    """``replace_keyframe`` (a keyframe densified again, a pose moved): the map of the
+    independent voxel average of the other keyframes and the new pointmap, in one version."""
+    rng = np.random.default_rng(5)
+    T = syn.loop_trajectory(12)
+    fmap = FusionMap(FusionConfig(voxel_size=VOXEL, max_depth_jump=None))
+    views = [keyframe_view(T[k], rng) for k in range(3)]
+    for k, (pts, conf) in enumerate(views):
+        fmap.add_keyframe(k, pts, conf, Sim3.from_pose(T[k]))
+    pts, conf = syn.noisy(syn.room_pointmap(T[1], K, W, H), rng, 0.002)  # a new estimate of keyframe 1
+    pose = Sim3(so3_exp([0.0, 0.01, 0.0]), [0.02, 0.0, 0.0], 1.0) @ Sim3.from_pose(T[1])
+    version = fmap.version
+    fmap.replace_keyframe(1, pts, conf, pose)
+    assert fmap.version == version + 1
+    entries = []
+    for (p, c), S in ((views[0], Sim3.from_pose(T[0])), ((pts, conf), pose), (views[2], Sim3.from_pose(T[2]))):
+        ok = c >= fmap.config.min_conf
+        entries.append((S.apply(np.asarray(p, np.float32)[ok].astype(np.float64)), np.asarray(c, np.float32)[ok]))
+    assert_same_map(as_dict(fmap), reference_fusion(entries))
+
+
 def test_memory_is_bounded_by_volume_not_by_time() -> None:
     rng = np.random.default_rng(4)
     T = syn.loop_trajectory(8)
