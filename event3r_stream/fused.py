@@ -302,14 +302,14 @@ class FusedReconstruction:
     def finish(self) -> None:
         """The end of the stream: the last keyframe's pointmap and factors in, the graph optimised
         with them, the densifying thread released."""
-        if self._pending is None:
-            return
-        self._settle()
-        self._densifier.shutdown()
-        self._densifier = None
-        moved = self.graph.update()
-        if moved and self.fmap is not None:
-            self.fmap.set_poses({k: self.graph.pose(k) for k in moved if k in self.fmap})
+        if self._pending is not None:
+            self._settle()
+            moved = self.graph.update()
+            if moved and self.fmap is not None:
+                self.fmap.set_poses({k: self.graph.pose(k) for k in moved if k in self.fmap})
+        if self._densifier is not None:
+            self._densifier.shutdown()
+            self._densifier = None
 
     def _align(self, G: Sim3) -> None:
         """The odometry mapped its world by ``G`` (metric and gravity-aligned with the IMU): so do
