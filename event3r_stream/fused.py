@@ -30,7 +30,7 @@ from __future__ import annotations
 import collections
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -246,8 +246,7 @@ class FusedReconstruction:
         for k in sorted(refined):
             self._restore(k)
         moved = (moved | refined) - set(new)
-        if moved and self.fmap is not None:
-            self.fmap.set_poses({k: self.graph.pose(k) for k in moved if k in self.fmap})
+        self._place(moved)
         self.current = new[-1]
         return tuple(sorted(moved))
 
@@ -304,12 +303,15 @@ class FusedReconstruction:
         with them, the densifying thread released."""
         if self._pending is not None:
             self._settle()
-            moved = self.graph.update()
-            if moved and self.fmap is not None:
-                self.fmap.set_poses({k: self.graph.pose(k) for k in moved if k in self.fmap})
+            self._place(self.graph.update())
         if self._densifier is not None:
             self._densifier.shutdown()
             self._densifier = None
+
+    def _place(self, moved: Iterable[int]) -> None:
+        """The map's keyframes among ``moved`` re-fused at their optimised poses."""
+        if moved and self.fmap is not None:
+            self.fmap.set_poses({k: self.graph.pose(k) for k in moved if k in self.fmap})
 
     def _align(self, G: Sim3) -> None:
         """The odometry mapped its world by ``G`` (metric and gravity-aligned with the IMU): so do

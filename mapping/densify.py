@@ -64,6 +64,11 @@ def _splat(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray) -> tuple[
     return total, count
 
 
+def _robust_sigma(x: np.ndarray) -> float:
+    """1.4826 times the median absolute deviation: a standard deviation that outliers do not move."""
+    return 1.4826 * float(np.median(np.abs(x - np.median(x))))
+
+
 def _plausible(z: np.ndarray, config: DensifyConfig) -> np.ndarray:
     """Finite positive depths within ``max_deviation`` robust sigmas (1.4826 MAD) of the median
     log depth: a landmark triangulated from too little parallax lands near infinity (or behind)
@@ -73,13 +78,8 @@ def _plausible(z: np.ndarray, config: DensifyConfig) -> np.ndarray:
         return ok
     logz = np.log(np.where(ok, z, 1.0))
     med = np.median(logz[ok])
-    sigma = max(1.4826 * float(np.median(np.abs(logz[ok] - med))), 0.05)
+    sigma = max(_robust_sigma(logz[ok]), 0.05)
     return ok & (np.abs(logz - med) <= config.max_deviation * sigma)
-
-
-def _robust_sigma(x: np.ndarray) -> float:
-    """1.4826 times the median absolute deviation: a standard deviation that outliers do not move."""
-    return 1.4826 * float(np.median(np.abs(x - np.median(x))))
 
 
 def _kernel_sums(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray, sigma_px: float
