@@ -59,6 +59,8 @@ class FusedConfig:
     covisibility: int = 2  # Event3R factors from a new keyframe to this many previous keyframes
     voxel_fraction: float = 0.01  # fusion voxel edge relative to the first keyframe's median depth
     recent_windows: int = 64  # windows' voxels kept so that a keyframe chosen late can be encoded
+    revisit_baseline: float = 0.1  # a keyframe this near an older one (share of its depth) ...
+    revisit_angle_deg: float = 10.0  # ... and turned less adds no pointmap: the map has its view (0: always adds)
     geometric: GeometricConfig = field(default_factory=GeometricConfig)
     weights: WeightsConfig = field(default_factory=WeightsConfig)
     densify: densify.DensifyConfig = field(default_factory=densify.DensifyConfig)
@@ -73,7 +75,8 @@ class FusedConfig:
             raise ValueError(f"[frontend] mode must be one of {MODES}, got {mode!r}")
         weights = WeightsConfig(**fe.pop("weights", {}))
         dens = densify.DensifyConfig(**fe.pop("densify", {}))
-        own = {k: fe.pop(k) for k in ("covisibility", "recent_windows") if k in fe}
+        own = {k: fe.pop(k) for k in ("covisibility", "recent_windows", "revisit_baseline", "revisit_angle_deg")
+               if k in fe}
         return cls(mode=mode, **own, voxel_fraction=cfg.get("tracking", {}).get("voxel_fraction", 0.01),
                    geometric=GeometricConfig.from_dict(fe), weights=weights, densify=dens,
                    fusion=FusionConfig(**cfg.get("fusion", {})))
@@ -130,7 +133,7 @@ class FusedReconstruction:
         self.fmap: FusionMap | None = None
         self.keyframes: dict[int, float] = {}  # id -> t_s
         self.current = -1
-        self.counts = {KEYFRAME: 0, TRACKED: 0, PREDICTED: 0, RESET: 0, "rotation_only": 0}
+        self.counts = {KEYFRAME: 0, TRACKED: 0, PREDICTED: 0, RESET: 0, "rotation_only": 0, "revisits": 0}
         self._recent: collections.OrderedDict[float, np.ndarray] = collections.OrderedDict()  # t_s -> voxels
         self._encodings: dict[int, Any] = {}
         self._factors: dict[str, dict[int, float]] = {"geometric": {}, "network": {}}  # id -> noise scale at add
@@ -160,6 +163,8 @@ class FusedReconstruction:
         moved: tuple[int, ...] = ()
         if r.aligned is not None:
             self._align(r.aligned)
+        if r.merged is not None:
+            self._merge(*r.merged)
         if r.new_keyframe is not None:
             moved = self._keyframes_from_odometry(r.moved)
             if r.aligned is not None:
@@ -263,8 +268,14 @@ class FusedReconstruction:
             self.graph.add_keyframe(k, S_pk)
             S, sig = self.geo.factor(p, k)
             self._odometry_factor[k] = (p, self._add_factor("geometric", p, k, S, sig, robust=False))
+            if odo.relocalised_from in self.keyframes:  # where the lost map was placed in an earlier one
+                S, sig = self.geo.factor(odo.relocalised_from, k)
+                self._add_factor("geometric", odo.relocalised_from, k, S, sig, robust=True)
         else:
             self.graph.add_keyframe(k, Sim3.from_pose(odo.T_wc, odo.unit))
+        if self._covered(k) is not None:  # a revisit: the graph has the keyframe, the map its view
+            self.counts["revisits"] += 1
+            return
         uv, z = self.geo.landmarks(k, self.grid)
         vox = self._recent.get(odo.t_s) if self.net is not None else None
         previous = [(p, self._encodings.get(p), self.fmap.keyframe(p)[0] if self.fmap is not None and p in self.fmap
@@ -272,6 +283,27 @@ class FusedReconstruction:
         if self._densifier is None:
             self._densifier = ThreadPoolExecutor(max_workers=1, thread_name_prefix="keyframe-densify")
         self._pending = (k, self._densifier.submit(self._densify, uv, z, vox, previous))
+
+    def _covered(self, k: int) -> int | None:
+        """An older keyframe of the map (not among the odometry's window before ``k``) that sees
+        what ``k`` sees: within ``revisit_baseline`` of ``k``'s median depth and
+        ``revisit_angle_deg``. Revisits so add no keyframe to the map, whose memory is then bounded
+        by the views of the space explored, not by time."""
+        c = self.config
+        depth = self.geo.median_depth(k)
+        if self.fmap is None or c.revisit_baseline <= 0 or not np.isfinite(depth):
+            return None
+        older = [j for j in self.fmap.keyframes if j < k - self.geo.config.odometry.window]
+        if not older:
+            return None
+        poses = self.graph.poses()  # one estimate for all
+        S_k = poses[k]
+        reach = c.revisit_baseline * depth * S_k.s
+        cos = np.cos(np.radians(c.revisit_angle_deg))
+        for j in older:
+            if np.linalg.norm(poses[j].t - S_k.t) < reach and (np.trace(poses[j].R.T @ S_k.R) - 1) / 2 > cos:
+                return j
+        return None
 
     def _settle(self) -> None:
         """The pending keyframe's pointmap into the map and its Event3R factors into the graph."""
@@ -325,6 +357,15 @@ class FusedReconstruction:
         for kf in sorted(old.keyframes):
             pts, conf, _ = old.keyframe(kf)
             self.fmap.add_keyframe(kf, pts, conf, self.graph.pose(kf))
+
+    def _merge(self, G: Sim3, keyframes: tuple[int, ...]) -> None:
+        """The odometry moved a young map (``keyframes``) into an earlier one by ``G``: so do the
+        graph and the map (the factors into it are measured again with the odometry's moved ones)."""
+        self._settle()
+        nodes = {k for k in keyframes if k in self.keyframes}
+        self._refresh_odometry_factors(tuple(sorted(nodes)))
+        self.graph.transform(G, nodes)
+        self._place(nodes)
 
     def _densify(self, uv: np.ndarray, z: np.ndarray, vox: np.ndarray | None,
                  previous: list[tuple[int, Any, np.ndarray | None]]) -> _Densified:

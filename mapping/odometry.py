@@ -33,6 +33,16 @@ whether the window became a keyframe. No trained weight is involved.
   predicted pose with the old scale (``LOST``), and while the new map waits for parallax its
   windows move on at the velocity of the last keyframes (for ``max_carry_s`` at most: the camera
   did not stop because tracking did).
+* **Relocalisation.** Until the new map starts, each window of a lost map may be placed in an
+  earlier one instead (:meth:`relocalise`, on the matches that ``mapping.places`` finds by
+  appearance): PnP-RANSAC on the matched keyframes' landmarks. The matched tracks then take
+  those landmarks' ids, so the keyframe made there and the next ones see the old landmarks, and
+  the bundle adjustment holds the matched keyframe fixed among them: the map goes on in the old
+  world, at its scale (counted in ``relocalised``). A map that started anyway (nothing matched
+  where tracking was lost) is young for its first ``window`` keyframes: when two of them are
+  placed alike in an earlier map (:meth:`merge`), the whole young map is moved into that
+  world by the similarity found (the step's ``merged``; counted in ``merged``), as ORB-SLAM's
+  Atlas merges maps.
 * **With an IMU** (``mapping.inertial``): once a map has ``init_keyframes`` keyframes, the
   visual-inertial initialisation finds gravity, the metric scale, the velocities and the gyro
   bias, and the whole odometry world is mapped once by that similarity (the step's ``aligned``);
@@ -55,6 +65,7 @@ stated in its own unit: :meth:`relative_sim`, :meth:`keyframe_landmarks`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -63,11 +74,14 @@ import gtsam
 
 from .bundle import BundleConfig, Observations, bundle_adjust, reprojection_errors
 from .inertial import Inertial, InertialTerms, initialise, make_bias
+from .places import PlaceMatch, PlacesConfig
 from .resection import fuse_rotation, refine_pose, translation_given_rotation
 from .sim3 import Sim3, so3_log
 
 # What a window's geometric pose is based on.
 INIT, ROTATION, TRACKED, KEYFRAME, HELD, LOST = "init", "rotation", "tracked", "keyframe", "held", "lost"
+RELOCALISED = "relocalised"  # counted beside KEYFRAME: a lost map's window placed in an earlier map
+MERGED = "merged"  # counted beside KEYFRAME: a young map recognised as an earlier one and moved into it
 
 
 @dataclass(frozen=True)
@@ -122,6 +136,8 @@ class OdometryResult:
     new_keyframe: int | None = None
     moved: tuple[int, ...] = ()  # keyframes whose pose the bundle adjustment changed
     aligned: Sim3 | None = None  # the similarity the visual-inertial initialisation applied to the world
+    renamed: tuple[np.ndarray, np.ndarray] | None = None  # relocalised: (track ids, the landmark ids they now carry)
+    merged: tuple[Sim3, tuple[int, ...]] | None = None  # a young map moved into an earlier one: (G, its keyframes)
 
 
 @dataclass
@@ -137,6 +153,7 @@ class OdoKeyframe:
     unit: float = 1.0  # world units per the keyframe's own unit (changes when the world is made metric)
     velocity: np.ndarray | None = None  # with an IMU: world velocity (m/s) and bias [acc, gyro]
     bias: np.ndarray | None = None
+    relocalised_from: int | None = None  # the earlier keyframe it was relocalised against
 
 
 @dataclass(frozen=True)
@@ -256,7 +273,10 @@ class Odometry:
         self.keyframes: dict[int, OdoKeyframe] = {}
         self.landmarks: dict[int, np.ndarray] = {}  # track id -> world point
         self.retired: dict[int, np.ndarray] = {}  # landmarks of maps given up on LOST (their keyframes keep them)
-        self.counts = {s: 0 for s in (INIT, ROTATION, TRACKED, KEYFRAME, HELD, LOST)}
+        self.counts = {s: 0 for s in (INIT, ROTATION, TRACKED, KEYFRAME, HELD, LOST, RELOCALISED, MERGED)}
+        self._young = False  # the current map started after a LOST that no relocalisation recovered
+        self._merge_try: tuple[int, Sim3] | None = None  # (map start, G): a young map's last placement in an earlier one
+        self._anchors: list[int] = []  # the last keyframes of earlier maps that a relocalisation matched
         self.rejected_bundles = 0  # keyframe adjustments undone for rescaling the map (_scale_jumped)
         self._T = np.eye(4) if origin is None else np.asarray(origin, dtype=np.float64)
         self._prev_T = self._T.copy()
@@ -438,7 +458,7 @@ class Odometry:
         return out[-self.inertial.config.init_max_frames:]
 
     def _map_keyframes(self) -> list[int]:
-        return [k for k in sorted(self.keyframes) if k >= self._map_start]
+        return list(range(self._map_start, max(self.keyframes, default=-1) + 1))  # (ids are consecutive)
 
     def _refining(self) -> bool:
         """True for the first ``refine_keyframes`` keyframes after the initialisation: while the
@@ -507,6 +527,7 @@ class Odometry:
                 self._recent = [*self._recent, _Frame(t_s, self._T.copy(), ids, uv)][-c.init_candidates:]
             return result
         frame, T_cur, inl, common, landmarks = made
+        self._young = self._map_start > 0
         self.landmarks.update(landmarks)
         self._advance(t_s, T_cur)
         self._ref, self._recent = None, []
@@ -717,7 +738,7 @@ class Odometry:
         if len(kfs) >= 2 and kfs[-1].t_s > kfs[0].t_s:
             self._carry = (t_s, T[:3, 3].copy(), (kfs[-1].T_wc[:3, 3] - kfs[0].T_wc[:3, 3]) / (kfs[-1].t_s - kfs[0].t_s))
         depths = [self._median_depth(k) for k in list(self.keyframes)[-2:]]
-        depths = [d for d in depths if np.isfinite(d)]
+        depths = [d for d in depths if np.isfinite(d) and d > 0]
         if depths:  # the last keyframes' depth pulled towards the world's unit: restarts do not walk the scale away
             w = self.config.restart_pull
             self._scale_hint = float(np.median(depths) ** (1 - w) * self._unit_depth ** w)
@@ -730,6 +751,164 @@ class Odometry:
         self._tracked = []
         self.counts[LOST] += 1
         return OdometryResult(T.copy(), LOST, self._current, 0, np.zeros(0, np.int64))
+
+    @property
+    def relocalising(self) -> bool:
+        """A map was lost and no new one has started yet: :meth:`relocalise` may place the window."""
+        return self._ref is not None and bool(self.keyframes)
+
+    def relocalise(self, t_s: float, ids: np.ndarray, uv: np.ndarray, matches: list[PlaceMatch],
+                   config: PlacesConfig) -> OdometryResult | None:
+        """Place a window of a lost map in an earlier map: PnP-RANSAC on the landmarks of the
+        keyframe tracks that its tracks ``ids`` (at ``uv``) matched (``matches``, best first; a
+        track or landmark matched twice keeps its first match). Accepted, the window becomes a
+        keyframe and its matched tracks take the landmarks' ids (``renamed``, for the tracker to
+        follow); None when the matches do not hold."""
+        ids = np.asarray(ids, dtype=np.int64)
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        placed = self._place(ids, uv, matches, config, lambda j: self.landmarks.get(j, self.retired.get(j)))
+        if placed is None:
+            return None
+        T_wc, rows, lm = placed
+        return self._relocalised(t_s, ids, uv, rows, lm, T_wc, matches[0].keyframe)
+
+    @property
+    def merging(self) -> bool:
+        """The current map started after a LOST that no relocalisation recovered, and is young
+        enough to be moved whole into the earlier map it may be seeing (:meth:`merge`)."""
+        return self._young and self.vi is None and len(self._map_keyframes()) <= self.config.window
+
+    def merge(self, n: int, matches: list[PlaceMatch], config: PlacesConfig) -> OdometryResult | None:
+        """Keyframe ``n`` of a young map (:attr:`merging`), its tracks matched to an earlier map's
+        keyframes (``matches``): where PnP on those landmarks places it, the whole young map is
+        moved into the earlier map's world by the similarity that puts ``n`` there (the scale from
+        the matched landmarks' depths against the young map's), and goes on in it, once an earlier
+        keyframe of the young map was placed by a similarity that agrees (``merge_agreement``:
+        corridors and repeated texture place one keyframe wrongly, rarely two alike, as ORB-SLAM
+        asks several keyframes to agree). The returned result is keyframe ``n``'s, with
+        ``merged`` and ``renamed``; None until then."""
+        kf = self.keyframes[n]
+        placed = self._place(kf.ids, kf.uv, matches, config, self.retired.get)
+        if placed is None:
+            return None
+        T_old, rows, lm = placed
+        young = np.array([self.landmarks.get(int(j), (np.nan,) * 3) for j in kf.ids[rows]], dtype=np.float64)
+        z_young = _in_camera(kf.T_wc, young)[:, 2]
+        z_old = _in_camera(T_old, np.stack([self.retired[int(j)] for j in lm]))[:, 2]
+        both = np.isfinite(z_young) & (z_young > 0)
+        if both.sum() < 5:
+            return None
+        s = float(np.median(z_old[both] / z_young[both]))
+        R = T_old[:3, :3] @ kf.T_wc[:3, :3].T
+        G = Sim3(R, T_old[:3, 3] - s * R @ kf.T_wc[:3, 3], s)
+        last, self._merge_try = self._merge_try, (self._map_start, G)
+        if last is None or last[0] != self._map_start or not self._agree(last[1], G, kf, float(np.median(z_old)),
+                                                                            config):
+            return None
+        keyframes = tuple(self._map_keyframes())
+        self._move_map(G, keyframes)
+        before = kf.ids[rows].copy()
+        kf.ids = kf.ids.copy()
+        kf.ids[rows] = lm
+        self._retire_landmarks()  # the young map's keyframes keep their points; tracking goes on on the old ones
+        self.landmarks = {j: self.retired.pop(j) for j in lm.tolist()}
+        kf.relocalised_from = matches[0].keyframe
+        self._anchors = [*self._anchors[-2:], matches[0].keyframe]
+        self._young = False
+        self._first = {int(b): self._first[int(a)] for a, b in zip(before, lm) if int(a) in self._first} | {
+            j: v for j, v in self._first.items() if j not in set(before.tolist())}
+        self.counts[MERGED] += 1
+        return OdometryResult(kf.T_wc.copy(), KEYFRAME, n, len(rows), np.zeros(0, np.int64), new_keyframe=n,
+                              moved=tuple(k for k in keyframes if k != n), renamed=(before, lm.copy()),
+                              merged=(G, keyframes))
+
+    @staticmethod
+    def _agree(G1: Sim3, G2: Sim3, kf: OdoKeyframe, depth: float, config: PlacesConfig) -> bool:
+        """Whether ``G1`` and ``G2`` put keyframe ``kf`` (its landmarks at ``depth``, once moved)
+        at the same place: within ``merge_agreement`` of the depth, in position, scale and angle."""
+        S = Sim3.from_pose(kf.T_wc, 1.0)
+        A, B = G1 @ S, G2 @ S
+        a = config.merge_agreement
+        turn = np.degrees(np.arccos(np.clip((np.trace(A.R.T @ B.R) - 1) / 2, -1.0, 1.0)))
+        return bool(np.linalg.norm(A.t - B.t) < a * depth and abs(np.log(G1.s / G2.s)) < a and turn < np.degrees(a))
+
+    def _place(self, ids: np.ndarray, uv: np.ndarray, matches: list[PlaceMatch], config: PlacesConfig,
+               landmark: Callable[[int], np.ndarray | None]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """PnP-RANSAC of tracks ``ids`` at ``uv`` on the landmarks (``landmark(id)``, None if it
+        has none) their matches point to: ``(T_wc, rows of the inliers, their landmark ids)``, or None."""
+        live = set(ids.tolist())
+        pairs: dict[int, tuple[int, np.ndarray]] = {}  # window row -> landmark id, point
+        taken: set[int] = set()
+        for m in matches:
+            for r, j in zip(m.rows.tolist(), m.keyframe_ids.tolist()):
+                X_j = None if r in pairs or j in taken or (j in live and j != ids[r]) else landmark(j)
+                if X_j is not None:
+                    pairs[r] = (j, X_j)
+                    taken.add(j)
+        if len(pairs) < config.min_inliers:
+            return None
+        rows = np.fromiter(pairs, np.int64, len(pairs))
+        lm = np.array([j for j, _ in pairs.values()], np.int64)
+        X = np.stack([x for _, x in pairs.values()])
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(X, uv[rows], self.K, None, iterationsCount=200,
+                                                 reprojectionError=config.pnp_px, confidence=0.999,
+                                                 flags=cv2.SOLVEPNP_EPNP)
+        if not ok or inl is None or len(inl) < max(config.min_inliers, config.min_inlier_share * len(rows)):
+            return None
+        inl = inl.reshape(-1)
+        rvec, tvec = cv2.solvePnPRefineLM(X[inl], uv[rows][inl], self.K, None, rvec, tvec)
+        T_cw = np.eye(4)
+        T_cw[:3, :3], T_cw[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+        T_wc = _inverse(T_cw)
+        if not np.all(_in_camera(T_wc, X[inl])[:, 2] > 0):  # a pose with landmarks behind it is no place
+            return None
+        return T_wc, rows[inl], lm[inl]
+
+    def _move_map(self, G: Sim3, keyframes: tuple[int, ...]) -> None:
+        """Apply ``x -> s R x + t`` to the current map: its ``keyframes``, landmarks and recent poses."""
+        def pose(T: np.ndarray) -> np.ndarray:
+            return (G @ Sim3.from_pose(T, 1.0)).T_wc
+
+        for k in keyframes:
+            self.keyframes[k].T_wc = pose(self.keyframes[k].T_wc)
+            self.keyframes[k].unit *= G.s
+        self.landmarks = {j: G.s * (G.R @ X) + G.t for j, X in self.landmarks.items()}
+        self._first_poses = {t: pose(T) for t, T in self._first_poses.items()}
+        self._tracked = [(t, pose(T)) for t, T in self._tracked]
+        self._T, self._prev_T = pose(self._T), pose(self._prev_T)
+
+    def has_landmark(self, ids: np.ndarray, earlier_maps: bool = False) -> np.ndarray:
+        """Which track ids have a landmark (of an earlier map only, with ``earlier_maps``)."""
+        if earlier_maps:
+            return np.fromiter((int(j) in self.retired for j in ids), bool, len(ids))
+        return np.fromiter((int(j) in self.landmarks or int(j) in self.retired for j in ids), bool, len(ids))
+
+    @property
+    def map_start(self) -> int:
+        """The current map's first keyframe id (the keyframes before it are earlier maps')."""
+        return self._map_start
+
+    def _relocalised(self, t_s: float, ids: np.ndarray, uv: np.ndarray, rows: np.ndarray, lm: np.ndarray,
+                     T_wc: np.ndarray, source: int) -> OdometryResult:
+        """Go on in the earlier map from pose ``T_wc``: tracks ``rows`` are landmarks ``lm``."""
+        before = ids[rows].copy()
+        ids = ids.copy()
+        ids[rows] = lm
+        self.landmarks = {int(j): self.landmarks.get(int(j), self.retired.pop(int(j), None)) for j in lm}
+        self._ref, self._recent, self._rays, self._carry = None, [], {}, None
+        self._advance(t_s, T_wc)
+        self._prev_T, self._prev_t = self._T.copy(), None  # the motion before is not this map's
+        self._first, self._first_poses = {}, {}
+        self._remember_first(t_s, T_wc, ids, uv)
+        n = self._add_keyframe(t_s, T_wc, ids, uv)
+        self.keyframes[n].landmarks_seen = len(rows)
+        self.keyframes[n].relocalised_from = source
+        self._young = False
+        self._anchors = [*self._anchors[-2:], source]  # (the bundle adjustment holds them: a few suffice)
+        self.counts[KEYFRAME] += 1
+        self.counts[RELOCALISED] += 1
+        return OdometryResult(T_wc.copy(), KEYFRAME, n, len(rows), np.zeros(0, np.int64), new_keyframe=n,
+                              renamed=(before, lm.copy()))
 
     def _retire_landmarks(self) -> None:
         """The landmarks no longer anchor tracking but stay in ``retired``, so that the keyframes
@@ -826,7 +1005,7 @@ class Odometry:
         lm = self.landmarks
         kf_rows, lm_rows, uv_rows = [], [], []
         for k, kfr in self.keyframes.items():
-            if k not in window and k < window[0] - 2 * c.window:
+            if k not in window and k < window[0] - 2 * c.window and k not in self._anchors:
                 continue
             sel = np.fromiter((int(j) in lm for j in kfr.ids), bool, len(kfr.ids))
             if k < self._map_start:

@@ -167,18 +167,23 @@ class PoseGraph:
             noise = gtsam.noiseModel.Robust.Create(m, noise)
         return gtsam.BetweenFactorSimilarity3(key(f.a), key(f.b), f.measured.to_gtsam(), noise)
 
-    def transform(self, G: Sim3) -> None:
+    def transform(self, G: Sim3, nodes: set[int] | None = None) -> None:
         """Map the whole graph by ``G`` (every ``S_wk`` becomes ``G S_wk``, the gauge prior too;
         relative factors are unchanged by it), e.g. once the world is made metric and
-        gravity-aligned. ISAM2 is rebuilt from the factors: a one-off cost."""
-        self.update()
-        poses = self.poses()
+        gravity-aligned; or only the keyframes ``nodes`` (a map moved into another: the factors
+        between them and the rest are the caller's to measure again). ISAM2 is rebuilt from the
+        factors (those not in it yet too): a one-off cost."""
+        poses = self.poses()  # (before any pending factor: they may hold for the transformed poses only)
+        self._pending_graph, self._pending_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        self._pending_ids, self._pending_nodes, self._pending_removals = [], {}, []
+        self._pending_touched, self._pending_loop = set(), False
         kf0, S0 = self._prior
-        self._prior = (kf0, G @ S0)
+        if nodes is None or kf0 in nodes:
+            self._prior = (kf0, G @ S0)
         self._isam = self._new_isam()
         values = gtsam.Values()
         for kf, S in poses.items():
-            values.insert(key(kf), (G @ S).to_gtsam())
+            values.insert(key(kf), (G @ S if nodes is None or kf in nodes else S).to_gtsam())
         result = self._isam.update(self._full_graph(), values)
         for fid, idx in zip(self._factors, list(result.getNewFactorsIndices())[1:]):
             self._factors[fid].isam_index = int(idx)

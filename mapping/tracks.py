@@ -96,6 +96,11 @@ class FeatureTracker:
         self.stats["dropped"] += int((~keep).sum())
         self._ids, self._pts = self._ids[keep], self._pts[keep]
 
+    def rename(self, ids: np.ndarray, new_ids: np.ndarray) -> None:
+        """Live tracks ``ids`` carry ``new_ids`` from now on (a relocalised track is an old landmark)."""
+        to = dict(zip(np.asarray(ids, dtype=np.int64).tolist(), np.asarray(new_ids, dtype=np.int64).tolist()))
+        self._ids = np.array([to.get(j, j) for j in self._ids.tolist()], np.int64)
+
     # --- steps ----------------------------------------------------------------------------
 
     def _follow(self, frame: np.ndarray) -> None:

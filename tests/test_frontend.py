@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -24,10 +25,12 @@ from event3r_stream.frontend.weights import SourceWeights, WeightsConfig
 from event3r_stream.mapping import synthetic
 from event3r_stream.mapping.geometry import umeyama
 from event3r_stream.mapping.bundle import Observations, bundle_adjust, reprojection_errors
-from event3r_stream.mapping.odometry import (HELD, INIT, KEYFRAME, LOST, ROTATION, TRACKED, Odometry, OdometryConfig,
-                                             _bearings, triangulate)
+from event3r_stream.events import Events
+from event3r_stream.mapping.odometry import (HELD, INIT, KEYFRAME, LOST, MERGED, RELOCALISED, ROTATION, TRACKED,
+                                             Odometry, OdometryConfig, _bearings, triangulate)
 from event3r_stream.mapping.sim3 import so3_exp
 from event3r_stream.mapping.tracks import FeatureTracker
+from event3r_stream.windowing import EventWindow
 
 W, H, F = 320, 240, 250.0  # the odometry-level camera
 K = synthetic.pinhole(W, H, F)
@@ -559,12 +562,15 @@ def test_tracker_on_blank_frames_has_no_tracks_and_drop_removes_ids():
 # --- the geometric source on event windows -----------------------------------------------------
 
 
-def run_source(windows, frames=None, source: GeometricSource | None = None):
-    """``GeometricSource.frame`` + ``observe`` over the windows (``frames[k]`` replaces a frame)."""
+def run_source(windows, frames=None, source: GeometricSource | None = None, cut: int | None = None):
+    """``GeometricSource.frame`` + ``observe`` over the windows (``frames[k]`` replaces a frame;
+    the tracker forgets every track before window ``cut``)."""
     src = GeometricSource(fs.event_camera()) if source is None else source
     frames = frames or {}
     results, images = [], []
     for k, w in enumerate(windows):
+        if k == cut:
+            src.tracker.reset()
         img = src.frame(w)
         img = frames.get(k, img)
         images.append(img)
@@ -656,6 +662,85 @@ def test_a_textureless_window_is_counted_and_tracking_resumes():
     assert all(s in MOVING for s in after[-5:]), after
 
 
+def looped_room(second_from: int = 8, first_from: int = 0):
+    """The room sweep from its window ``first_from``, then the camera back at window
+    ``second_from`` of it (a jump: the stream goes on in time) for the rest of the sweep.
+    Returns the scene, the windows and the sweep's window each one shows."""
+    scene, windows = fs.room_event_scene()
+    span = len(windows) * scene.dt_us
+    again = [EventWindow(Events(w.events.x, w.events.y, w.events.t + span, w.events.p, w.events.width,
+                                w.events.height), w.t0_us + span, w.dt_us, len(windows) + i)
+             for i, w in enumerate(windows[second_from:])]
+    return (scene, list(windows[first_from:]) + again,
+            list(range(first_from, len(windows))) + list(range(second_from, len(windows))))
+
+
+def same_views(results, view, first: int) -> np.ndarray:
+    """The distance between each window's position after the first pass (its first ``first``
+    windows) and the first pass's at the same view, where that one was measured from a map."""
+    k0 = first_keyframe([r.status for r in results])
+    pose = {view[i]: results[i].T_wc for i in range(k0, first)}
+    later = [i for i in range(first, len(results)) if view[i] in pose and results[i].status in MOVING]
+    return np.array([np.linalg.norm(results[i].T_wc[:3, 3] - pose[view[i]][:3, 3]) for i in later]), later
+
+
+@pytest.mark.parametrize("relocalise", [True, False])
+def test_a_jump_back_to_a_seen_view_is_relocalised_into_the_same_map(relocalise):
+    """The camera jumps back to a view of the sweep and the tracks are cut there (the KLT of a
+    random-dot room can follow a jump onto the wrong dots): tracking is lost, and the next window
+    is matched by appearance to the keyframes that saw it and placed in the old map by PnP: the
+    second pass's poses are the first pass's at the same views (within 3% of the path, in the
+    odometry's own world, no alignment: each pass is within 2% of the truth), its tracks carry
+    the old landmarks' ids, and no map is started again. Without relocalisation the same stream starts a new map instead, which
+    the prediction places elsewhere."""
+    scene, windows, view = looped_room()
+    config = GeometricConfig(relocalise=replace(GeometricConfig().relocalise, enabled=relocalise))
+    n = len(scene)
+    results, _, src = run_source(windows, source=GeometricSource(fs.event_camera(), config), cut=n)
+    odo = src.odometry
+    assert odo.counts[LOST] >= 1
+    jump = next(i for i in range(n, len(results)) if results[i].status == LOST)
+    assert jump <= n + 1
+    err, second = same_views(results, view, n)
+    path = float(np.sum(np.linalg.norm(np.diff(poses_of(results[:n])[:, :3, 3], axis=0), axis=1)))
+    if not relocalise:
+        assert odo.counts[RELOCALISED] == 0 and np.median(err) > 0.05 * path
+        return
+    assert odo.counts[RELOCALISED] == 1 and odo.counts[LOST] == 1, odo.counts
+    back = next(i for i in range(jump + 1, len(results)) if results[i].renamed is not None)
+    assert back <= jump + 3 and results[back].status == KEYFRAME
+    kf = odo.keyframes[results[back].keyframe]
+    assert kf.relocalised_from is not None and kf.relocalised_from < odo.keyframes[results[jump - 1].keyframe].id
+    assert second[0] <= back + 2 and len(second) == len(results) - second[0] and np.all(err < 0.03 * path), \
+        (err / path).round(4)
+    old_ids = set(np.concatenate([odo.keyframes[k].ids for k in odo.keyframes if odo.keyframes[k].t_s < n * DT]).tolist())
+    assert len(set(results[back].renamed[1].tolist()) & old_ids) == len(results[back].renamed[1]) >= 15
+    assert all(r.status in MOVING for r in results[back:]), [r.status for r in results[back:]]
+
+
+def test_a_new_map_that_comes_back_to_an_old_one_is_moved_into_it():
+    """The sweep from its middle, then the camera back at its start with the tracks cut: nothing
+    there was seen, so a new map starts (at the prediction, in its own scale). When it reaches the
+    first map's views its keyframe is recognised there and the whole young map is moved into the
+    old world by one similarity (``merged``): from then on the windows are where the first pass
+    put the same views (within 3% of the path)."""
+    scene, windows, view = looped_room(second_from=0, first_from=16)
+    first = len(scene) - 16
+    results, _, src = run_source(windows, cut=first)
+    odo = src.odometry
+    assert odo.counts[MERGED] == 1 and odo.counts[RELOCALISED] == 0 and odo.counts[LOST] == 1, odo.counts
+    merge = next(i for i, r in enumerate(results) if r.merged is not None)
+    G, moved = results[merge].merged
+    assert results[merge].new_keyframe in moved and len(moved) >= 2 and all(k >= odo.map_start for k in moved)
+    assert 0.5 < G.s < 2 and view[merge] >= 16
+    err, later = same_views(results, view, first)
+    path = float(np.sum(np.linalg.norm(np.diff(poses_of(results[:first])[:, :3, 3], axis=0), axis=1)))
+    after = np.array([i > merge for i in later])
+    assert after.sum() >= 15 and np.all(err[after] < 0.03 * path), (err / path).round(4)
+    p = results[merge - 1].T_wc[:3, 3]
+    assert np.linalg.norm(G.s * G.R @ p + G.t - p) > 0.1 * path  # before, the young map was elsewhere
+
+
 # --- noise scales learned from residuals -------------------------------------------------------
 
 
@@ -686,10 +771,38 @@ def test_source_weights_learn_the_noise_scale_from_chi_square_residuals():
 
 
 def test_geometric_config_reads_nested_tables():
-    """``[frontend]`` of the pipeline config: the source's own keys, ``[frontend.tracker]`` and
-    ``[frontend.odometry]``; keys of other parts of the front end are left alone."""
+    """``[frontend]`` of the pipeline config: the source's own keys, ``[frontend.tracker]``,
+    ``[frontend.odometry]`` and ``[frontend.relocalise]``; keys of other parts of the front end
+    are left alone."""
     cfg = GeometricConfig.from_dict({"rot_sigma": 0.01, "mode": "both", "tracker": {"max_features": 123},
-                                     "odometry": {"min_tracks": 9}})
+                                     "odometry": {"min_tracks": 9}, "relocalise": {"thumbnail": [16, 12]}})
     assert cfg.rot_sigma == 0.01 and cfg.tracker.max_features == 123 and cfg.odometry.min_tracks == 9
+    assert cfg.relocalise.thumbnail == (16, 12) and cfg.relocalise.enabled
     src = GeometricSource(fs.event_camera(), cfg)
     assert src.tracker.config.max_features == 123 and src.odometry.config.min_tracks == 9
+    assert GeometricSource(fs.event_camera(), GeometricConfig.from_dict({"relocalise": {"enabled": False}})).places is None
+
+
+def test_places_match_a_shifted_frame_to_the_keyframe_tracks_it_shows():
+    """``mapping.places.Places`` on a real event frame of the room: a window shifted by a few
+    pixels (the same view) is retrieved and its tracks matched to the keyframe's at the same
+    scene points, with few wrong matches; a blank frame retrieves nothing."""
+    from event3r_stream.mapping.places import Places
+
+    scene, windows = fs.room_event_scene()
+    src = GeometricSource(fs.event_camera())
+    frame = src.frame(windows[20])
+    corners = cv2.goodFeaturesToTrack(frame, 200, 0.01, 6).reshape(-1, 2)
+    places = Places()
+    places.add(7, frame, np.arange(len(corners)) + 1000, corners)
+    shift = np.array([5.0, 3.0])
+    moved = np.zeros_like(frame)
+    moved[3:, 5:] = frame[:-3, :-5]
+    uv = corners + shift
+    inside = (uv[:, 0] < frame.shape[1] - 20) & (uv[:, 1] < frame.shape[0] - 20)
+    matches = places.match(moved, uv[inside])
+    assert [m.keyframe for m in matches] == [7]
+    m = matches[0]
+    right = m.keyframe_ids - 1000 == np.flatnonzero(inside)[m.rows]
+    assert len(m.rows) > 0.5 * inside.sum() and right.mean() > 0.95, (len(m.rows), inside.sum(), right.mean())
+    assert places.match(np.zeros_like(frame), corners) == []

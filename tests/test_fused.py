@@ -46,15 +46,19 @@ def model(truth: np.ndarray, wrong: bool = False) -> fs.RoomPairModel:
     return fs.RoomPairModel(truth, grid_K(), *fs.GRID_SIZE, wrong=wrong)
 
 
-def run_loop(mode: str, windows, truth, wrong: bool = False, frames: dict | None = None):
-    """The loop ``[frontend] mode`` builds, over ``windows``; a window's "voxel grid" carries its
-    index for the oracle. ``frames[k]`` replaces window k's event frame. Returns the window poses
-    and the loop, finished."""
+def run_loop(mode: str, windows, truth, wrong: bool = False, frames: dict | None = None, cut: int | None = None,
+             frontend: dict | None = None):
+    """The loop ``[frontend] mode`` builds (more ``[frontend]`` settings in ``frontend``), over
+    ``windows``; a window's "voxel grid" carries its index for the oracle. ``frames[k]`` replaces
+    window k's event frame; the tracks are cut before window ``cut``. Returns the window poses and
+    the loop, finished."""
     predictor = model(truth, wrong)
-    cfg = {"frontend": {"mode": mode}, "tracking": {"min_conf": 1.0}}
+    cfg = {"frontend": {"mode": mode, **(frontend or {})}, "tracking": {"min_conf": 1.0}}
     _, recon = build_reconstruction(cfg, fs.event_camera(), predictor)
     poses = []
     for k, w in enumerate(windows):
+        if k == cut:
+            recon.geo.tracker.reset()
         vox = np.full((1, 1, 1), k, np.float32)
         prepared = recon.encode(vox, w)
         if frames and k in frames:
@@ -143,6 +147,49 @@ def test_geometric_mode_builds_the_graph_from_the_odometry():
     summary = recon.summary()
     assert summary["mode"] == "geometric" and set(summary["noise_scale"]) == {"geometric"}
     assert summary["odometry"]["counts"] == odo.counts
+
+
+def test_a_revisit_adds_no_keyframe_to_the_map_and_moves_no_pose():
+    """The camera jumps back to the sweep's middle and goes over it again (relocalised into the
+    same map): the second pass's keyframes are nodes of the graph, but those that see what an
+    older keyframe saw add no pointmap, so the map grows by far less than with every keyframe
+    added (``revisit_baseline = 0``); the poses are the same either way."""
+    import test_frontend
+
+    scene, windows, view = test_frontend.looped_room(second_from=12)
+    truth = scene.truth[view]
+    n = len(scene)
+    on, recon = run_loop("geometric", windows, truth, cut=n)
+    off, every = run_loop("geometric", windows, truth, cut=n, frontend={"revisit_baseline": 0.0})
+    assert recon.geo.odometry.counts["relocalised"] == 1
+    assert recon.counts["revisits"] >= 3 and every.counts["revisits"] == 0
+    assert set(recon.keyframes) == set(every.keyframes) == set(every.fmap.keyframes)
+    assert len(recon.fmap.keyframes) == len(recon.keyframes) - recon.counts["revisits"]
+    added = len(every.fmap) - len(recon.fmap)
+    assert added > 0.2 * len(every.fmap), (len(recon.fmap), len(every.fmap))
+    np.testing.assert_allclose(trajectory(on), trajectory(off), atol=1e-9)
+
+
+def test_a_young_map_merged_into_an_old_one_takes_its_graph_nodes_and_pointmaps_along():
+    """The odometry moves a young map into the first one (``test_frontend``'s merge scene): the
+    loop moves the young keyframes' graph nodes by the same similarity, measures their factors
+    again and re-fuses their pointmaps there, so the windows after the merge are where the
+    first pass put the same views and each map keyframe is fused at its graph pose."""
+    import test_frontend
+
+    scene, windows, view = test_frontend.looped_room(second_from=0, first_from=16)
+    first = len(scene) - 16
+    poses, recon = run_loop("geometric", windows, scene.truth[view], cut=first)
+    odo = recon.geo.odometry
+    assert odo.counts["merged"] == 1
+    young = [k for k in recon.keyframes if k >= odo.map_start]
+    assert len(young) >= 4
+    err, later = test_frontend.same_views(poses, view, first)
+    path = float(np.sum(np.linalg.norm(np.diff(trajectory(poses[:first])[:, :3, 3], axis=0), axis=1)))
+    assert len(later) >= 15 and np.median(err) < 0.03 * path, (err / path).round(4)
+    for k in recon.fmap.keyframes:
+        S = recon.graph.pose(k)
+        assert np.linalg.norm(recon.fmap.keyframe(k)[2].t - S.t) < 0.01 * path, k
 
 
 def test_a_pause_through_the_loop_is_counted_as_predicted():

@@ -11,7 +11,8 @@ keyframe the landmarks it saw (:meth:`landmarks`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+import collections
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -22,6 +23,7 @@ from ..events import Events
 from ..imu import ImuCalibration, ImuSamples
 from ..mapping.inertial import Inertial, InertialConfig
 from ..mapping.odometry import Odometry, OdometryConfig, OdometryResult
+from ..mapping.places import Places, PlacesConfig
 from ..mapping.sim3 import Sim3
 from ..mapping.tracks import FeatureTracker, TrackerConfig
 from ..windowing import EventWindow
@@ -42,6 +44,7 @@ class GeometricConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     inertial: InertialConfig = field(default_factory=InertialConfig)
+    relocalise: PlacesConfig = field(default_factory=PlacesConfig)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "GeometricConfig":
@@ -49,9 +52,12 @@ class GeometricConfig:
         tracker = TrackerConfig(**d.pop("tracker", {}))
         odo = dict(d.pop("odometry", {}))
         inertial = InertialConfig.from_dict(d.pop("inertial", {}))
+        places = dict(d.pop("relocalise", {}))
+        if "thumbnail" in places:
+            places["thumbnail"] = tuple(places["thumbnail"])
         names = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names}, tracker=tracker, odometry=OdometryConfig(**odo),
-                   inertial=inertial)
+                   inertial=inertial, relocalise=PlacesConfig(**places))
 
 
 class GeometricSource:
@@ -70,6 +76,9 @@ class GeometricSource:
         self.K = self.frames.camera.K
         self.tracker = FeatureTracker(config.tracker)
         self.odometry = Odometry(self.K, config.odometry, inertial=inertial)
+        self.places = Places(config.relocalise) if config.relocalise.enabled else None
+        self._frames: collections.OrderedDict[float, np.ndarray] = collections.OrderedDict()  # recent, by t_s
+        self._placed = -1  # the last keyframe whose place was looked at
         self._min_events = int(config.events_per_pixel * camera.width * camera.height)
         self._previous: Events | None = None  # the encoder thread's last window
 
@@ -109,10 +118,42 @@ class GeometricSource:
         if not frame.any():
             return self.odometry.step(t_s, np.zeros(0, np.int64), np.zeros((0, 2)))
         tracks = self.tracker.track(frame)
-        result = self.odometry.step(t_s, tracks.ids, tracks.pts)
+        result = None
+        if self.places is not None and self.odometry.relocalising:
+            result = self.odometry.relocalise(t_s, tracks.ids, tracks.pts, self.places.match(frame, tracks.pts, self.odometry.has_landmark),
+                                              self.config.relocalise)
+        if result is None:
+            result = self.odometry.step(t_s, tracks.ids, tracks.pts)
+            if result.new_keyframe is not None and self.places is not None and self.odometry.merging:
+                merged = self._merged(frame, result.new_keyframe)
+                if merged is not None:
+                    result = replace(merged, outliers=result.outliers)
+        if result.renamed is not None:
+            self.tracker.rename(*result.renamed)
         if len(result.outliers):
             self.tracker.drop(result.outliers)
+        self._remember_places(t_s, frame)
         return result
+
+    def _merged(self, frame: np.ndarray, n: int) -> OdometryResult | None:
+        """The young map moved into an earlier one where its new keyframe ``n`` is recognised there."""
+        odo = self.odometry
+        usable = lambda ids: odo.has_landmark(ids, earlier_maps=True)  # noqa: E731
+        matches = self.places.match(frame, odo.keyframes[n].uv, usable, before=odo.map_start)
+        return odo.merge(n, matches, self.config.relocalise) if matches else None
+
+    def _remember_places(self, t_s: float, frame: np.ndarray) -> None:
+        """The new keyframes' places, from their frames (a map's first keyframe is an earlier window)."""
+        if self.places is None:
+            return
+        self._frames[t_s] = frame
+        while len(self._frames) > 16:
+            self._frames.popitem(last=False)
+        for k in range(self._placed + 1, max(self.odometry.keyframes, default=-1) + 1):
+            kf = self.odometry.keyframes[k]
+            if kf.t_s in self._frames:
+                self.places.add(k, self._frames[kf.t_s], kf.ids, kf.uv)
+            self._placed = k
 
     def add_imu(self, samples: ImuSamples) -> None:
         """IMU samples up to the end of the next window to observe (ignored without an IMU)."""
