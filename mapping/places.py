@@ -33,7 +33,7 @@ class PlacesConfig:
     patch_px: int = 31  # the binary descriptor's patch edge
     max_hamming: int = 80  # of 256 bits: matches further apart are dropped
     ratio: float = 0.85  # best / second-best Hamming distance below this
-    min_inliers: int = 15  # PnP inliers to accept a relocalisation
+    min_inliers: int = 12  # PnP inliers to accept a relocalisation
     min_inlier_share: float = 0.5  # ... and their share of the matched landmarks
     pnp_px: float = 3.0  # PnP RANSAC threshold (pixels)
     merge_agreement: float = 0.1  # a young map is merged once two of its keyframes place it alike (share of depth,
