@@ -28,6 +28,7 @@ keyframe's median landmark depth (``[frontend.odometry] depth_scale``).
 from __future__ import annotations
 
 import collections
+import itertools
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Iterable
@@ -293,15 +294,14 @@ class FusedReconstruction:
         depth = self.geo.median_depth(k)
         if self.fmap is None or c.revisit_baseline <= 0 or not np.isfinite(depth):
             return None
-        older = [j for j in self.fmap.keyframes if j < k - self.geo.config.odometry.window]
-        if not older:
-            return None
-        poses = self.graph.poses()  # one estimate for all
-        S_k = poses[k]
+        S_k = self.graph.pose(k)
         reach = c.revisit_baseline * depth * S_k.s
         cos = np.cos(np.radians(c.revisit_angle_deg))
-        for j in older:
-            if np.linalg.norm(poses[j].t - S_k.t) < reach and (np.trace(poses[j].R.T @ S_k.R) - 1) / 2 > cos:
+        for j in self.fmap.keyframes:  # (their poses only: the map keeps far fewer keyframes than the graph)
+            if j >= k - self.geo.config.odometry.window:
+                continue
+            S_j = self.graph.pose(j)
+            if np.linalg.norm(S_j.t - S_k.t) < reach and (np.trace(S_j.R.T @ S_k.R) - 1) / 2 > cos:
                 return j
         return None
 
@@ -440,11 +440,10 @@ class FusedReconstruction:
 
     def _learn_weights(self) -> None:
         """Each source's noise scale from its recent factors' residuals (chi2 with stated sigmas)."""
-        poses = self.graph.poses()
-        for source, factors in self._factors.items():
-            recent = list(factors.items())[-self.config.weights.recent:]
+        for source, factors in self._factors.items():  # (the poses of these factors only: the graph grows)
+            recent = list(itertools.islice(reversed(factors.items()), self.config.weights.recent))[::-1]
             if recent:
-                chi = [self.graph.factor_chi2(fid, poses) * scale**2 for fid, scale in recent]
+                chi = [self.graph.factor_chi2(fid) * scale**2 for fid, scale in recent]
                 self.weights.observe(source, chi)
 
     # --- results ---------------------------------------------------------------------------
