@@ -396,18 +396,18 @@ class FusionMap:
         total = old.conf + c_new
         mix = np.divide(c_new, total, out=np.zeros_like(total), where=total > 0)[..., None]
         new_pts = np.where(ok[..., None], old.pts + mix * (np.nan_to_num(pts) - old.pts), old.pts)
-        new = self._keyframe(new_pts.astype(np.float32), total, old.pose)
-        self._commit([(old, new)], add_first=True)
-        self._keyframes[kf] = new
+        self._swap(kf, self._keyframe(new_pts.astype(np.float32), total, old.pose))
 
     def replace_keyframe(self, kf: int, pts: np.ndarray, conf: np.ndarray, pose: Sim3) -> None:
         """A keyframe's pointmap (own frame) replaced, e.g. densified again after its landmarks
-        were refined, and fused at ``pose``: one version, the new points added before the old are
-        taken out, since most stay in their cells (see ``_commit``'s ``add_first``)."""
-        old = self._keyframes[kf]
+        were refined, and fused at ``pose``."""
         pts, conf = self._checked(pts, conf)
-        new = self._keyframe(pts.copy(), conf.copy(), pose)
-        self._commit([(old, new)], add_first=True)
+        self._swap(kf, self._keyframe(pts.copy(), conf.copy(), pose))
+
+    def _swap(self, kf: int, new: _Keyframe) -> None:
+        """Keyframe ``kf`` becomes ``new`` in one version: the new points are added before the old
+        are taken out, since most stay in their cells (see ``_commit``'s ``add_first``)."""
+        self._commit([(self._keyframes[kf], new)], add_first=True)
         self._keyframes[kf] = new
 
     def remove_keyframe(self, kf: int) -> None:

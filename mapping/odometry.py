@@ -65,7 +65,7 @@ stated in its own unit: :meth:`relative_sim`, :meth:`keyframe_landmarks`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Callable
+from typing import Callable, Iterable
 
 import cv2
 import numpy as np
@@ -468,20 +468,27 @@ class Odometry:
         after = [k for k in self._map_keyframes() if self.keyframes[k].t_s > self.vi["t_s"]]
         return 0 < len(after) <= self.inertial.config.refine_keyframes and len(self._map_keyframes()) > self.config.window
 
-    def _map_world(self, G: Sim3) -> None:
-        """Apply the similarity ``x -> s R x`` to every pose, landmark and world ray."""
+    def _map_world(self, G: Sim3, keyframes: Iterable[int] | None = None) -> None:
+        """Apply the similarity ``x -> s R x + t`` to every pose, landmark and world ray; or, given
+        the current map's ``keyframes``, to the current map alone (them, its landmarks and its
+        recent poses: a young map moved into an earlier one)."""
         def pose(T: np.ndarray) -> np.ndarray:
             return (G @ Sim3.from_pose(T, 1.0)).T_wc
 
-        for kf in self.keyframes.values():
+        whole = keyframes is None
+        for k in (self.keyframes if whole else keyframes):
+            kf = self.keyframes[k]
             kf.T_wc = pose(kf.T_wc)
             kf.unit *= G.s
-        for store in (self.landmarks, self.retired):
+        for store in ((self.landmarks, self.retired) if whole else (self.landmarks,)):
             for j, X in store.items():
-                store[j] = G.s * (G.R @ X)
-        self._rays = {j: G.R @ f for j, f in self._rays.items()}
+                store[j] = G.s * (G.R @ X) + G.t
         self._first_poses = {t: pose(T) for t, T in self._first_poses.items()}
+        self._tracked = [(t, pose(T)) for t, T in self._tracked]
         self._T, self._prev_T = pose(self._T), pose(self._prev_T)
+        if not whole:
+            return
+        self._rays = {j: G.R @ f for j, f in self._rays.items()}
         if self._ref is not None:
             self._ref = replace(self._ref, T_wc=pose(self._ref.T_wc))
         self._recent = [replace(f, T_wc=pose(f.T_wc)) for f in self._recent]
@@ -806,7 +813,7 @@ class Odometry:
                                                                             config):
             return None
         keyframes = tuple(self._map_keyframes())
-        self._move_map(G, keyframes)
+        self._map_world(G, keyframes)
         before = kf.ids[rows].copy()
         kf.ids = kf.ids.copy()
         kf.ids[rows] = lm
@@ -815,8 +822,9 @@ class Odometry:
         kf.relocalised_from = matches[0].keyframe
         self._anchors = [*self._anchors[-2:], matches[0].keyframe]
         self._young = False
+        renamed = set(before.tolist())
         self._first = {int(b): self._first[int(a)] for a, b in zip(before, lm) if int(a) in self._first} | {
-            j: v for j, v in self._first.items() if j not in set(before.tolist())}
+            j: v for j, v in self._first.items() if j not in renamed}
         self.counts[MERGED] += 1
         return OdometryResult(kf.T_wc.copy(), KEYFRAME, n, len(rows), np.zeros(0, np.int64), new_keyframe=n,
                               moved=tuple(k for k in keyframes if k != n), renamed=(before, lm.copy()),
@@ -863,19 +871,6 @@ class Odometry:
         if not np.all(_in_camera(T_wc, X[inl])[:, 2] > 0):  # a pose with landmarks behind it is no place
             return None
         return T_wc, rows[inl], lm[inl]
-
-    def _move_map(self, G: Sim3, keyframes: tuple[int, ...]) -> None:
-        """Apply ``x -> s R x + t`` to the current map: its ``keyframes``, landmarks and recent poses."""
-        def pose(T: np.ndarray) -> np.ndarray:
-            return (G @ Sim3.from_pose(T, 1.0)).T_wc
-
-        for k in keyframes:
-            self.keyframes[k].T_wc = pose(self.keyframes[k].T_wc)
-            self.keyframes[k].unit *= G.s
-        self.landmarks = {j: G.s * (G.R @ X) + G.t for j, X in self.landmarks.items()}
-        self._first_poses = {t: pose(T) for t, T in self._first_poses.items()}
-        self._tracked = [(t, pose(T)) for t, T in self._tracked]
-        self._T, self._prev_T = pose(self._T), pose(self._prev_T)
 
     def has_landmark(self, ids: np.ndarray, earlier_maps: bool = False) -> np.ndarray:
         """Which track ids have a landmark (of an earlier map only, with ``earlier_maps``)."""

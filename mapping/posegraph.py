@@ -174,9 +174,7 @@ class PoseGraph:
         between them and the rest are the caller's to measure again). ISAM2 is rebuilt from the
         factors (those not in it yet too): a one-off cost."""
         poses = self.poses()  # (before any pending factor: they may hold for the transformed poses only)
-        self._pending_graph, self._pending_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        self._pending_ids, self._pending_nodes, self._pending_removals = [], {}, []
-        self._pending_touched, self._pending_loop = set(), False
+        self._clear_pending()
         kf0, S0 = self._prior
         if nodes is None or kf0 in nodes:
             self._prior = (kf0, G @ S0)
@@ -213,7 +211,6 @@ class PoseGraph:
         ``poses()`` for all of them).
         """
         result = self._isam.update(self._pending_graph, self._pending_values, self._pending_removals)
-        self._pending_removals = []
         for fid, idx in zip(self._pending_ids, result.getNewFactorsIndices()):
             if fid >= 0:
                 self._factors[fid].isam_index = int(idx)
@@ -221,14 +218,19 @@ class PoseGraph:
         n_extra = n_extra if extra_iterations is None else extra_iterations
         touched = self._nodes if n_extra else self._pending_touched
         moved = sorted(touched)
+        self._clear_pending()
+        self._iterate(n_extra)
+        return moved
+
+    def _clear_pending(self) -> None:
+        """Nothing waits for the next ``update`` (the pending nodes and factors are in ISAM2)."""
         self._pending_graph = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         self._pending_ids = []
         self._pending_loop = False
         self._pending_nodes = {}
         self._pending_touched = set()
-        self._iterate(n_extra)
-        return moved
+        self._pending_removals = []
 
     def _iterate(self, n: int) -> None:
         """Up to ``n`` extra ISAM2 steps, stopping once no variable relinearizes."""

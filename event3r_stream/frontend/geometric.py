@@ -12,6 +12,7 @@ keyframe the landmarks it saw (:meth:`landmarks`).
 from __future__ import annotations
 
 import collections
+import functools
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -120,8 +121,8 @@ class GeometricSource:
         tracks = self.tracker.track(frame)
         result = None
         if self.places is not None and self.odometry.relocalising:
-            result = self.odometry.relocalise(t_s, tracks.ids, tracks.pts, self.places.match(frame, tracks.pts, self.odometry.has_landmark),
-                                              self.config.relocalise)
+            matches = self.places.match(frame, tracks.pts, self.odometry.has_landmark)
+            result = self.odometry.relocalise(t_s, tracks.ids, tracks.pts, matches, self.config.relocalise)
         if result is None:
             result = self.odometry.step(t_s, tracks.ids, tracks.pts)
             if result.new_keyframe is not None and self.places is not None and self.odometry.merging:
@@ -138,8 +139,8 @@ class GeometricSource:
     def _merged(self, frame: np.ndarray, n: int) -> OdometryResult | None:
         """The young map moved into an earlier one where its new keyframe ``n`` is recognised there."""
         odo = self.odometry
-        usable = lambda ids: odo.has_landmark(ids, earlier_maps=True)  # noqa: E731
-        matches = self.places.match(frame, odo.keyframes[n].uv, usable, before=odo.map_start)
+        matches = self.places.match(frame, odo.keyframes[n].uv, functools.partial(odo.has_landmark, earlier_maps=True),
+                                    before=odo.map_start)
         return odo.merge(n, matches, self.config.relocalise) if matches else None
 
     def _remember_places(self, t_s: float, frame: np.ndarray) -> None:
