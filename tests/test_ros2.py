@@ -69,7 +69,8 @@ def test_run_publisher_sends_ros_messages_over_zenoh(hub, client):
     store = MapStore()
     pub = RunPublisher(hub, "rt", ros2=ros2.Ros2Publisher(hub, "rt", map_period_s=0.0))
     pub.serve(map_provider=store.provider)
-    assert wait_until(lambda: pub._ros2.pose_topic.pub.matching_status.matching)
+    # both topics see the subscribers before anything is sent (ROS 2 topics drop under congestion)
+    assert wait_until(lambda: all(t.pub.matching_status.matching for t in (pub._ros2.pose_topic, pub._ros2.cloud_topic)))
     T = np.eye(4)
     T[:3, 3] = [4, 5, 6]
     pub.pose(3.5, T)
