@@ -333,9 +333,12 @@ class FusedReconstruction:
     def finish(self) -> None:
         """The end of the stream: the last keyframe's pointmap and factors in, the graph optimised
         with them, the densifying thread released."""
-        if self._pending is not None:
-            self._settle()
-            self._place(self.graph.update())
+        self._settle()
+        moved = tuple(k for k in self.geo.odometry.refine() if k in self.keyframes)
+        self._refresh_odometry_factors(moved)
+        for k in moved:
+            self._restore(k)
+        self._place(set(self.graph.update()) | set(moved))
         if self._densifier is not None:
             self._densifier.shutdown()
             self._densifier = None

@@ -111,6 +111,7 @@ class OdometryConfig:
     window: int = 6  # keyframes in the local bundle adjustment
     max_scale_jump: float = 2.0  # a new keyframe's adjustment that scales the map by more is undone
     max_speed_depths: float = 20.0  # a PnP pose that moved faster (keyframe median depths per second) is LOST
+    final_keyframes: int = 100  # the stream's end: one bundle adjustment over the map's last this many (0: none)
     bundle: BundleConfig = field(default_factory=BundleConfig)
 
 
@@ -1051,6 +1052,23 @@ class Odometry:
         for j in bad:
             lm.pop(int(j), None)
         return [k for k in used if k not in fixed]
+
+    def refine(self) -> list[int]:
+        """At the end of a stream: a bundle adjustment over the current map's last
+        ``final_keyframes`` keyframes, so that those the window left behind agree with every
+        landmark seen since (solved again without the landmarks a pass found bad, three passes at
+        most). Returns the keyframes it moved."""
+        n = self.config.final_keyframes
+        ids = self._map_keyframes()[-n:] if n > 0 else []
+        if len(ids) <= self.config.window:  # the window's adjustments saw them together
+            return []
+        moved: set[int] = set()
+        for _ in range(3):  # solved again while a pass removes landmarks that stayed bad (ORB-SLAM's two stages)
+            before = len(self.landmarks)
+            moved.update(self._local_bundle(ids[-1], chain=ids))
+            if len(self.landmarks) == before:
+                break
+        return sorted(moved)
 
     def _gyro_rotations(self, used: list[int]) -> list[tuple[int, int, np.ndarray, float]]:
         """The gyro's turn between consecutive keyframes of ``used`` (sorted), as bundle terms."""

@@ -113,6 +113,28 @@ def test_odometry_recovers_a_simulated_trajectory(seed):
                    f"rotation: RPE {m['rpe_rot_deg_rmse']:.2f} deg, worst window {rot:.2f} deg")
 
 
+def test_the_final_bundle_adjustment_brings_back_keyframes_the_window_left_behind():
+    """``Odometry.refine`` (the stream's end) adjusts the map's keyframes together: the keyframes
+    older than the window, knocked 2 cm off their place (1 % of a 2 m sweep), come back within a
+    fifth of that, held by the landmarks they saw; the first (the gauge) stays; those knocked
+    are among the keyframes it reports moved."""
+    X = fs.cloud(400, seed=0)
+    T = fs.smooth_trajectory(2 * N, span=2.0)
+    _, odo = run_odometry(T, X, 0)
+    ids = sorted(odo.keyframes)
+    old = ids[2:-odo.config.window]
+    assert len(old) >= 2, ids
+    place = {k: odo.keyframes[k].T_wc[:3, 3].copy() for k in ids}
+    rng = np.random.default_rng(1)
+    for k in old:
+        odo.keyframes[k].T_wc[:3, 3] += rng.normal(0.0, 0.02 / np.sqrt(3), 3)
+    knocked = np.array([np.linalg.norm(odo.keyframes[k].T_wc[:3, 3] - place[k]) for k in old])
+    moved = odo.refine()
+    back = np.array([np.linalg.norm(odo.keyframes[k].T_wc[:3, 3] - place[k]) for k in old])
+    assert set(old) <= set(moved) and ids[0] not in moved
+    assert np.all(back < 0.2 * knocked), (knocked, back)
+
+
 def test_bundle_adjustment_with_a_scale_anchor_refines_the_initial_pair():
     """The initial pair's bundle adjustment (one keyframe fixed, the scale kept by a range factor
     between the two) must refine the second keyframe: here its baseline direction starts 5
