@@ -331,8 +331,9 @@ class FusedReconstruction:
             self._add_factor("network", p, k, rel.S, rel.sigmas, robust=True)
 
     def finish(self) -> None:
-        """The end of the stream: the last keyframe's pointmap and factors in, the graph optimised
-        with them, the densifying thread released."""
+        """The end of the stream: the last keyframe's pointmap and factors in; the odometry's final
+        bundle adjustment (:meth:`~.mapping.odometry.Odometry.refine`), whose keyframes' factors are
+        measured again and pointmaps re-fused; the graph optimised; the densifying thread released."""
         self._settle()
         moved = tuple(k for k in self.geo.odometry.refine() if k in self.keyframes)
         self._refresh_odometry_factors(moved)
