@@ -838,8 +838,8 @@ class Odometry:
         S = Sim3.from_pose(kf.T_wc, 1.0)
         A, B = G1 @ S, G2 @ S
         a = config.merge_agreement
-        turn = np.degrees(np.arccos(np.clip((np.trace(A.R.T @ B.R) - 1) / 2, -1.0, 1.0)))
-        return bool(np.linalg.norm(A.t - B.t) < a * depth and abs(np.log(G1.s / G2.s)) < a and turn < np.degrees(a))
+        turn = float(np.linalg.norm(so3_log(A.R.T @ B.R)))
+        return bool(np.linalg.norm(A.t - B.t) < a * depth and abs(np.log(G1.s / G2.s)) < a and turn < a)
 
     def _place(self, ids: np.ndarray, uv: np.ndarray, matches: list[PlaceMatch], config: PlacesConfig,
                landmark: Callable[[int], np.ndarray | None]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
