@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 
 from .camera import Camera
+from .config import check_table, load_config, subtable
+from .errors import InputError
 from .events import Events
 from .frontend.geometric import GeometricSource
 from .frontend.network import NetworkSource
@@ -27,6 +29,27 @@ from .pipeline import Reconstruction, TrackingConfig
 from .runner import ImuInput, Runner, RunSettings
 from .voxel import Voxelizer
 from .windowing import EventWindow, Windower
+
+
+PLAIN_TABLES = ("window", "model", "run")  # read as dicts; the other tables become settings dataclasses
+
+
+def check_config(cfg: dict[str, Any], source: str) -> dict[str, Any]:
+    """``cfg`` (a pipeline config from ``source``) when every table and key in it is one the
+    pipeline reads, with a value of the right type; else InputError naming ``source``, the table
+    and the key: a typo is never a setting silently left at its default."""
+    shipped = load_config("pipeline", "default")
+    try:
+        unknown = sorted(set(cfg) - set(shipped))
+        if unknown:
+            raise ValueError(f"unknown table(s) {', '.join(unknown)} (known: {', '.join(sorted(shipped))})")
+        for name in PLAIN_TABLES:
+            check_table(subtable(cfg, name), shipped[name], name)
+        FusedConfig.from_dict(cfg)
+        TrackingConfig.from_dict(cfg)
+    except ValueError as exc:
+        raise InputError(source, str(exc)) from None
+    return cfg
 
 
 def load_model(cfg: dict[str, Any]):

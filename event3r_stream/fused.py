@@ -30,17 +30,18 @@ from __future__ import annotations
 import collections
 import itertools
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Iterable
 
 import numpy as np
 
 from .camera import GridFit
+from .config import build, check_keys, subtable
 from .frontend.geometric import GeometricConfig, GeometricSource
 from .frontend.network import NetworkSource
 from .frontend.weights import SourceWeights, WeightsConfig
 from .imu import ImuSamples
-from .mapping import densify, geometry
+from .mapping import densify
 from .mapping.fusion import FusionConfig, FusionMap
 from .mapping.odometry import HELD, KEYFRAME as ODO_KEYFRAME, LOST
 from .mapping.posegraph import PoseGraph
@@ -69,18 +70,20 @@ class FusedConfig:
 
     @classmethod
     def from_dict(cls, cfg: dict[str, Any]) -> "FusedConfig":
-        """From the pipeline config's tables (missing values keep their defaults)."""
-        fe = dict(cfg.get("frontend", {}))
-        mode = str(fe.pop("mode", "both"))
-        if mode not in MODES:
-            raise ValueError(f"[frontend] mode must be one of {MODES}, got {mode!r}")
-        weights = WeightsConfig(**fe.pop("weights", {}))
-        dens = densify.DensifyConfig(**fe.pop("densify", {}))
-        own = {k: fe.pop(k) for k in ("covisibility", "recent_windows", "revisit_baseline", "revisit_angle_deg")
-               if k in fe}
-        return cls(mode=mode, **own, voxel_fraction=cfg.get("tracking", {}).get("voxel_fraction", 0.01),
-                   geometric=GeometricConfig.from_dict(fe), weights=weights, densify=dens,
-                   fusion=FusionConfig(**cfg.get("fusion", {})))
+        """From the pipeline config's tables (missing values keep their defaults; an unknown key
+        or a wrong type is a ValueError that names it). ``[frontend]`` holds this loop's keys and
+        the geometric source's (:class:`GeometricConfig`) side by side."""
+        fe = dict(subtable(cfg, "frontend"))
+        own = {f.name for f in fields(cls)} - {"geometric", "fusion", "voxel_fraction"}
+        source = {f.name for f in fields(GeometricConfig)}
+        check_keys(fe, own | source, "frontend")
+        geometric = {k: fe.pop(k) for k in source if k in fe}
+        out = build(cls, fe, "frontend")
+        if out.mode not in MODES:
+            raise ValueError(f"[frontend] mode must be one of {MODES}, got {out.mode!r}")
+        return replace(out, voxel_fraction=subtable(cfg, "tracking").get("voxel_fraction", 0.01),
+                       geometric=build(GeometricConfig, geometric, "frontend"),
+                       fusion=build(FusionConfig, subtable(cfg, "fusion"), "fusion"))
 
 
 @dataclass(frozen=True)

@@ -126,18 +126,23 @@ def trajectory_metrics(
     """ATE (translation RMSE) and RPE (consecutive frames) of TUM rows, evo-aligned in Sim(3).
 
     ``max_diff`` is the largest timestamp difference (seconds) for associating poses.
+    ``ate_standing_still`` is the ATE of the trivial estimate, a camera that never moved, at the
+    same stamps (the reference's spread about its centroid: where any alignment puts a constant
+    pose at best), the trajectory's counterpart of the constant-depth predictor.
     """
     from evo.core import metrics
 
     ref, aligned, _, _, scale = align(ref_rows, est_rows, max_diff, correct_scale)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((ref, aligned))
+    xyz = ref.positions_xyz
     out = {
         "ate_rmse": float(ape.get_statistic(metrics.StatisticsType.rmse)),
         "ate_mean": float(ape.get_statistic(metrics.StatisticsType.mean)),
         "scale": scale,
         "matched": int(ref.num_poses),
         "path_length": float(ref.path_length),
+        "ate_standing_still": float(np.sqrt(np.mean(np.sum((xyz - xyz.mean(axis=0)) ** 2, axis=1)))),
     }
     if ref.num_poses > 1:
         for name, relation in (("rpe_trans_rmse", metrics.PoseRelation.translation_part),

@@ -13,11 +13,12 @@ is the first keyframe and the origin.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
+from .config import build
 from .frontend.network import PairModel
 from .mapping import geometry
 from .mapping.fusion import FusionConfig, FusionMap
@@ -51,14 +52,11 @@ class TrackingConfig:
 
     @classmethod
     def from_dict(cls, cfg: dict[str, Any]) -> "TrackingConfig":
-        """Build from the pipeline config's tables (missing values keep their defaults)."""
-        return cls(
-            **cfg.get("tracking", {}),
-            keyframe=KeyframePolicy(**cfg.get("keyframe", {})),
-            loop=LoopConfig(**cfg.get("loop", {})),
-            motion=MotionConfig(**cfg.get("motion", {})),
-            fusion=FusionConfig(**cfg.get("fusion", {})),
-        )
+        """Build from the pipeline config's tables (missing values keep their defaults; an
+        unknown key or a wrong type is a ValueError that names it)."""
+        tables = {"keyframe": KeyframePolicy, "loop": LoopConfig, "motion": MotionConfig, "fusion": FusionConfig}
+        return replace(build(cls, cfg.get("tracking", {}), "tracking", exclude=tuple(tables)),
+                       **{name: build(kind, cfg.get(name, {}), name) for name, kind in tables.items()})
 
 
 @dataclass(frozen=True)

@@ -57,12 +57,6 @@ class InertialConfig:
     rotation_prior: bool = True  # the gyro's turn as a prior on PnP's rotation and, before the initialisation, the keyframes'
     rotation_rate_sigma: float = 0.02  # ... its sigma per second of the turn (rad/s: an unknown bias of that size)
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "InertialConfig":
-        d = dict(d)
-        noise = ImuNoise(**d.pop("noise", {}))
-        return cls(**d, noise=noise)
-
 
 def bias_vector(b: gtsam.imuBias.ConstantBias) -> np.ndarray:
     """``[acc (3), gyro (3)]``."""

@@ -83,6 +83,25 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, case, command):
     assert not (tmp_path / "o.h5").exists()  # nothing half-written
 
 
+@pytest.mark.parametrize("table, message", [
+    ('[frontend.odometry]\nwindw = 6\n', "[frontend.odometry]: unknown key(s) windw (known: bundle, "),
+    ('[frontnd]\nmode = "geometric"\n', "unknown table(s) frontnd (known: "),
+    ('[run]\nflush_s = "often"\n', "[run] flush_s: expected float, got a string 'often'"),
+    ('[keyframe]\nmax_rotation = [1, 2]\n', "[keyframe] max_rotation: expected float, got a list"),
+    ('[frontend]\nmode = "optical"\n', "[frontend] mode must be one of"),
+])
+def test_a_pipeline_config_with_a_setting_it_does_not_read_is_one_line_and_exit_2(tmp_path, capsys, table, message):
+    """``run`` (default flags: zenoh on) with a config that has a typo or a wrong type: one line
+    naming the file, the table and the key, exit 2, and nothing written."""
+    config = tmp_path / "bad.toml"
+    config.write_text('extends = "default"\n' + table)
+    src = ecd_folder(tmp_path, random_events(2000, 240, 180))
+    assert main(["run", str(src), "--out", str(tmp_path / "out"), "--config", str(config)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"event3r-stream run: error: {config}: ") and message in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
 def test_sort_flag(tmp_path, capsys):
     path, _ = bad_inputs(tmp_path)["unsorted"]
     with pytest.warns(UserWarning, match="not sorted"):

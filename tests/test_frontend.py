@@ -21,6 +21,7 @@ from scipy.stats import chi2
 
 import frontend_scenes as fs
 from event3r_stream.frontend.geometric import GeometricConfig, GeometricSource
+from event3r_stream.fused import FusedConfig
 from event3r_stream.frontend.weights import SourceWeights, WeightsConfig
 from event3r_stream.mapping import synthetic
 from event3r_stream.mapping.geometry import umeyama
@@ -793,16 +794,35 @@ def test_source_weights_learn_the_noise_scale_from_chi_square_residuals():
 
 
 def test_geometric_config_reads_nested_tables():
-    """``[frontend]`` of the pipeline config: the source's own keys, ``[frontend.tracker]``,
-    ``[frontend.odometry]`` and ``[frontend.relocalise]``; keys of other parts of the front end
-    are left alone."""
-    cfg = GeometricConfig.from_dict({"rot_sigma": 0.01, "mode": "both", "tracker": {"max_features": 123},
-                                     "odometry": {"min_tracks": 9}, "relocalise": {"thumbnail": [16, 12]}})
+    """``[frontend]`` of the pipeline config: the source's own keys beside the fused loop's
+    (``mode``), ``[frontend.tracker]``, ``[frontend.odometry]`` with its ``bundle`` table,
+    ``[frontend.relocalise]`` and ``[frontend.inertial.noise]``; an integer is taken for a float."""
+    cfg = FusedConfig.from_dict({"frontend": {
+        "rot_sigma": 0.01, "mode": "geometric", "tracker": {"max_features": 123},
+        "odometry": {"min_tracks": 9, "bundle": {"huber_k": 2}}, "relocalise": {"thumbnail": [16, 12]},
+        "inertial": {"noise": {"rate_hz": 200}}}}).geometric
     assert cfg.rot_sigma == 0.01 and cfg.tracker.max_features == 123 and cfg.odometry.min_tracks == 9
+    assert cfg.odometry.bundle.huber_k == 2.0 and cfg.inertial.noise.rate_hz == 200.0
     assert cfg.relocalise.thumbnail == (16, 12) and cfg.relocalise.enabled
     src = GeometricSource(fs.event_camera(), cfg)
     assert src.tracker.config.max_features == 123 and src.odometry.config.min_tracks == 9
-    assert GeometricSource(fs.event_camera(), GeometricConfig.from_dict({"relocalise": {"enabled": False}})).places is None
+    off = FusedConfig.from_dict({"frontend": {"relocalise": {"enabled": False}}}).geometric
+    assert GeometricSource(fs.event_camera(), off).places is None
+
+
+@pytest.mark.parametrize("frontend, message", [
+    ({"events_per_pixl": 1.0}, r"\[frontend\]: unknown key\(s\) events_per_pixl \(known: .*events_per_pixel"),
+    ({"odometry": {"windw": 6}}, r"\[frontend.odometry\]: unknown key\(s\) windw"),
+    ({"odometry": {"window": "six"}}, r"\[frontend.odometry\] window: expected int, got a string 'six'"),
+    ({"odometry": {"pnp_px": True}}, r"\[frontend.odometry\] pnp_px: expected float, got a boolean"),
+    ({"odometry": {"bundle": 3}}, r"\[frontend.odometry.bundle\] must be a table, got an integer"),
+    ({"inertial": {"noise": {"gyro": 1e-4}}}, r"\[frontend.inertial.noise\]: unknown key\(s\) gyro"),
+])
+def test_a_frontend_setting_that_is_not_one_is_refused_by_name(frontend, message):
+    """A typo or a wrong type in ``[frontend]`` is an error naming the table and the key, never
+    a setting silently left at its default."""
+    with pytest.raises(ValueError, match=message):
+        FusedConfig.from_dict({"frontend": frontend})
 
 
 def test_places_match_a_shifted_frame_to_the_keyframe_tracks_it_shows():

@@ -60,6 +60,9 @@ def test_ate_of_an_estimate_that_never_moved_is_the_spread_of_the_reference():
     m = metrics.trajectory_metrics(_tum(t, pos, q), still)  # no Umeyama alignment exists
     spread = np.sqrt(np.mean(np.sum((pos - pos.mean(axis=0)) ** 2, axis=1)))
     assert m["ate_rmse"] == pytest.approx(spread) and m["scale"] == 1.0
+    assert m["ate_standing_still"] == pytest.approx(spread)  # the report's trivial estimate is this one
+    moving = metrics.trajectory_metrics(_tum(t, pos, q), _tum(t, 2.0 * pos, q))
+    assert moving["ate_rmse"] == pytest.approx(0.0, abs=1e-9) and moving["ate_standing_still"] == pytest.approx(spread)
 
 
 def test_a_straight_reference_is_still_aligned_in_sim3():

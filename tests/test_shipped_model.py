@@ -9,14 +9,12 @@ import json
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from event3r_stream import poses
 from event3r_stream.cli import main
 from event3r_stream.errors import InputError
 from event3r_stream.evaluation import PairSpec, evaluate_pairs
-from event3r_stream.io import open_recording, outputs
+from event3r_stream.io import open_recording
 from event3r_stream.model import Predictor
 from event3r_stream.model.checkpoint import MANIFEST, file_sha256, load_checkpoint, shipped_checkpoint
 from event3r_stream.sim.catalogue import lookup
@@ -77,9 +75,5 @@ def test_pipeline_with_the_shipped_model_beats_a_camera_that_never_moved(corrido
     out = tmp_path / "run"
     assert main(["run", str(corridor), "--out", str(out), "--no-zenoh"]) == 0
     assert main(["eval", str(out), "--gt", str(corridor)]) == 0
-    ate = json.loads((out / "eval" / "report.json").read_text())["run"]["trajectory"]["ate_rmse"]
-    stamps = outputs.read_trajectory(out / "trajectory.tum")[:, 0]
-    with open_recording(corridor) as rec:
-        xyz = poses.interpolate(rec.groundtruth.poses, stamps)[:, :3, 3]
-    standing_still = float(np.sqrt(((xyz - xyz.mean(0)) ** 2).sum(1).mean()))
-    assert ate < 0.8 * standing_still, (ate, standing_still)
+    traj = json.loads((out / "eval" / "report.json").read_text())["run"]["trajectory"]
+    assert traj["ate_rmse"] < 0.8 * traj["ate_standing_still"], traj

@@ -8,7 +8,6 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import Any, Iterable
 
-import numpy as np
 from tqdm import tqdm
 
 from .. import interrupts
@@ -19,7 +18,7 @@ from ..events import Events
 from ..io import Recording
 from ..io.sources import replay
 from ..io.transport import add_zenoh_arguments, open_session, run_publisher, session_config
-from ..assembly import build_runner, load_model, warm_up
+from ..assembly import build_runner, check_config, load_model, warm_up
 from ..runner import ImuInput, Runner
 
 
@@ -59,7 +58,7 @@ def pipeline_config(args: argparse.Namespace) -> dict[str, Any]:
             model[key] = getattr(args, key)
     if window.get("dt_ms", 50.0) <= 0 or window.get("stride_ms", 50.0) <= 0:
         raise InputError("--window-ms/--stride-ms", "window length and stride must be positive")
-    return {**cfg, "window": window, "model": model}
+    return check_config({**cfg, "window": window, "model": model}, str(args.config))
 
 
 def execute(

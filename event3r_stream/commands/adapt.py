@@ -46,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
+    from ..assembly import check_config
     from ..config import load_config
     from ..model.checkpoint import file_sha256, load_checkpoint, shipped_checkpoint
     from ..model.config import ModelConfig
@@ -58,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(args.out, "--out must name a .pt file")
     if args.threads:
         torch.set_num_threads(args.threads)
-    cfg = load_config("pipeline", args.config)
+    cfg = check_config(load_config("pipeline", args.config), str(args.config))
     train = load_train_config(args.train_config)
     loop = {k: v for k, v in {"minutes": args.minutes, "steps": args.steps}.items() if v is not None}
     train = dataclasses.replace(train, loop=dataclasses.replace(train.loop, **loop))

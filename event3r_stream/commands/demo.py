@@ -46,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
     traj, depth = result["trajectory"], result.get("keyframe_depth", {})
     const = result.get("keyframe_depth_constant", {})
     print(f"ATE {traj['ate_rmse']:.4f} m (Sim(3)-aligned, path length {traj['path_length']:.2f} m, "
-          f"RPE {traj.get('rpe_trans_rmse', float('nan')):.4f} m)")
+          f"RPE {traj.get('rpe_trans_rmse', float('nan')):.4f} m; a camera that never moved: "
+          f"ATE {traj['ate_standing_still']:.4f} m)")
     if depth:
         print(f"keyframe depth AbsRel {depth['abs_rel']:.3f}, delta<1.25 {depth['delta1']:.3f} "
               f"(constant depth on the same frames: AbsRel {const.get('abs_rel', float('nan')):.3f})")

@@ -13,8 +13,7 @@ from __future__ import annotations
 
 import collections
 import functools
-from dataclasses import dataclass, field, fields, replace
-from typing import Any
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -46,19 +45,6 @@ class GeometricConfig:
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     inertial: InertialConfig = field(default_factory=InertialConfig)
     relocalise: PlacesConfig = field(default_factory=PlacesConfig)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "GeometricConfig":
-        d = dict(d)
-        tracker = TrackerConfig(**d.pop("tracker", {}))
-        odo = dict(d.pop("odometry", {}))
-        inertial = InertialConfig.from_dict(d.pop("inertial", {}))
-        places = dict(d.pop("relocalise", {}))
-        if "thumbnail" in places:
-            places["thumbnail"] = tuple(places["thumbnail"])
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names}, tracker=tracker, odometry=OdometryConfig(**odo),
-                   inertial=inertial, relocalise=PlacesConfig(**places))
 
 
 class GeometricSource:

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from ..config import load_config
+from ..config import build, load_config
 from ..errors import InputError
 from .augment import EventAugment
 from .mbm import MBMSettings
@@ -76,25 +76,17 @@ class TrainConfig:
         return d
 
 
-def _make(cls: type, table: dict[str, Any], where: str) -> Any:
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ValueError(f"[{where}]: unknown key(s) {', '.join(unknown)} (known: {', '.join(sorted(known))})")
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in table.items()})
-
-
 def train_config_from_dict(data: dict[str, Any]) -> TrainConfig:
     """Parse the nested TOML form; unknown tables and keys are errors."""
     data = dict(data)
     loss = dict(data.pop("loss", {}))
     pairing = {k: loss.pop(k) for k in [f.name for f in fields(Pairing)] if k in loss}
     out: dict[str, Any] = {
-        "loss": _make(LossWeights, loss, "loss"),
-        "pairing": _make(Pairing, pairing, "loss"),
+        "loss": build(LossWeights, loss, "loss"),
+        "pairing": build(Pairing, pairing, "loss"),
     }
     for name, cls in (("optim", Optim), ("loop", Loop), ("mbm", MBMSettings), ("augment", EventAugment)):
-        out[name] = _make(cls, data.pop(name, {}), name)
+        out[name] = build(cls, data.pop(name, {}), name)
     for key in ("stage", "model"):
         if key in data:
             out[key] = str(data.pop(key))
