@@ -63,6 +63,8 @@ class FusedConfig:
     recent_windows: int = 64  # windows' voxels kept so that a keyframe chosen late can be encoded
     revisit_baseline: float = 0.1  # a keyframe this near an older one (share of its depth) ...
     revisit_angle_deg: float = 10.0  # ... and turned less adds no pointmap: the map has its view (0: always adds)
+    revisit_matches: float = 0.3  # ... nor one with this share of its tracks matched to an older keyframe's, over the
+    # whole image (GeometricSource.seen_before: a view seen before, wherever its pose was put; 0: off)
     geometric: GeometricConfig = field(default_factory=GeometricConfig)
     weights: WeightsConfig = field(default_factory=WeightsConfig)
     densify: densify.DensifyConfig = field(default_factory=densify.DensifyConfig)
@@ -277,7 +279,8 @@ class FusedReconstruction:
                 self._add_factor("geometric", odo.relocalised_from, k, S, sig, robust=True)
         else:
             self.graph.add_keyframe(k, Sim3.from_pose(odo.T_wc, odo.unit))
-        if self._covered(k) is not None:  # a revisit: the graph has the keyframe, the map its view
+        # a revisit, by its pose or by its view: the graph has the keyframe, the map its view
+        if self._covered(k) is not None or self.geo.seen_before(k, self.config.revisit_matches) is not None:
             self.counts["revisits"] += 1
             return
         uv, z = self.geo.landmarks(k, self.grid)

@@ -65,6 +65,10 @@ class Places:
     def __len__(self) -> int:
         return len(self._tracks)
 
+    def described(self, keyframe: int) -> np.ndarray:
+        """The ids of ``keyframe``'s tracks that have a descriptor (none for a keyframe with no place)."""
+        return self._tracks[keyframe][0] if keyframe in self._tracks else np.zeros(0, np.int64)
+
     def thumbnail(self, frame: np.ndarray) -> np.ndarray | None:
         """The frame's global descriptor (None for a blank frame)."""
         small = cv2.resize(frame, self.config.thumbnail, interpolation=cv2.INTER_AREA).astype(np.float32)

@@ -153,14 +153,14 @@ def test_a_revisit_adds_no_keyframe_to_the_map_and_moves_no_pose():
     """The camera jumps back to the sweep's middle and goes over it again (relocalised into the
     same map): the second pass's keyframes are nodes of the graph, but those that see what an
     older keyframe saw add no pointmap, so the map grows by far less than with every keyframe
-    added (``revisit_baseline = 0``); the poses are the same either way."""
+    added (``revisit_baseline = 0``, ``revisit_matches = 0``); the poses are the same either way."""
     import test_frontend
 
     scene, windows, view = test_frontend.looped_room(second_from=12)
     truth = scene.truth[view]
     n = len(scene)
     on, recon = run_loop("geometric", windows, truth, cut=n)
-    off, every = run_loop("geometric", windows, truth, cut=n, frontend={"revisit_baseline": 0.0})
+    off, every = run_loop("geometric", windows, truth, cut=n, frontend={"revisit_baseline": 0.0, "revisit_matches": 0.0})
     assert recon.geo.odometry.counts["relocalised"] == 1
     assert recon.counts["revisits"] >= 3 and every.counts["revisits"] == 0
     assert set(recon.keyframes) == set(every.keyframes) == set(every.fmap.keyframes)
@@ -168,6 +168,32 @@ def test_a_revisit_adds_no_keyframe_to_the_map_and_moves_no_pose():
     added = len(every.fmap) - len(recon.fmap)
     assert added > 0.2 * len(every.fmap), (len(recon.fmap), len(every.fmap))
     np.testing.assert_allclose(trajectory(on), trajectory(off), atol=1e-9)
+
+
+def test_a_view_seen_before_adds_no_pointmap_though_no_pose_says_so():
+    """The camera jumps back to the sweep's middle, and no earlier map is recognised geometrically
+    (relocalisation asks for more PnP inliers than there are tracks): a new map starts where the
+    prediction puts it, away from the first pass's keyframes, so no pose makes its keyframes
+    revisits. Their views match the first pass's keyframes' tracks over the whole image, so they
+    add no pointmap (``revisit_matches``), and the map stays the first pass's; with the rule off
+    every one of them adds a copy of the room beside it. The poses are the same either way, and
+    the first pass alone, which sees each view once, has no such revisit."""
+    import test_frontend
+
+    scene, windows, view = test_frontend.looped_room(second_from=12)
+    truth = scene.truth[view]
+    n = len(scene)
+    unplaced = {"relocalise": {"min_inliers": 10_000}}
+    on, recon = run_loop("geometric", windows, truth, cut=n, frontend=unplaced)
+    off, every = run_loop("geometric", windows, truth, cut=n, frontend={**unplaced, "revisit_matches": 0.0})
+    odo = recon.geo.odometry
+    assert odo.counts["relocalised"] == odo.counts["merged"] == 0 and odo.map_start > 0, odo.counts
+    second = [k for k in recon.keyframes if k >= odo.map_start]
+    assert every.counts["revisits"] == 0 and recon.counts["revisits"] >= len(second) // 2 >= 2, recon.counts
+    assert len(every.fmap) > 1.3 * len(recon.fmap), (len(recon.fmap), len(every.fmap))
+    np.testing.assert_allclose(trajectory(on), trajectory(off), atol=1e-9)
+    _, first = run_loop("geometric", windows[:n], truth[:n])
+    assert first.counts["revisits"] == 0 and set(first.fmap.keyframes) == set(first.keyframes)
 
 
 def test_a_young_map_merged_into_an_old_one_takes_its_graph_nodes_and_pointmaps_along():

@@ -31,6 +31,11 @@ from ..windowing import EventWindow
 NAME = "geometric"
 
 
+def _extent(uv: np.ndarray) -> np.ndarray:
+    """The 10-90 % extent of pixels ``uv`` (N, 2), in u and in v."""
+    return np.percentile(uv, 90, axis=0) - np.percentile(uv, 10, axis=0)
+
+
 @dataclass(frozen=True)
 class GeometricConfig:
     """``[frontend]`` settings of the geometric source (nested ``tracker`` / ``odometry`` tables)."""
@@ -141,6 +146,25 @@ class GeometricSource:
             if kf.t_s in self._frames:
                 self.places.add(k, self._frames[kf.t_s], kf.ids, kf.uv)
             self._placed = k
+
+    def seen_before(self, k: int, share: float, spread: float = 0.7) -> int | None:
+        """An older keyframe (not among the odometry's window before ``k``) whose place shows
+        keyframe ``k``'s whole view: at least ``share`` of ``k``'s described tracks matched to its
+        tracks, spread over the image (their 10-90 % extent, in each direction, at least ``spread``
+        of all the described tracks': a view that overlaps half of an old one is not seen before).
+        Appearance alone, where the poses cannot tell: a relocalisation that put the camera a
+        little off, or a map that started after a loss and was never merged, sees an old view
+        from a pose of its own."""
+        kf = self.odometry.keyframes[k]
+        frame = self._frames.get(kf.t_s)
+        if self.places is None or share <= 0 or frame is None:
+            return None
+        described = kf.uv[np.isin(kf.ids, self.places.described(k))]
+        matches = self.places.match(frame, kf.uv, before=k - self.config.odometry.window)
+        best = max(matches, key=lambda m: len(m.rows), default=None)
+        if best is None or len(best.rows) < max(share * len(described), 2):
+            return None
+        return best.keyframe if np.all(_extent(kf.uv[best.rows]) >= spread * _extent(described)) else None
 
     def add_imu(self, samples: ImuSamples) -> None:
         """IMU samples up to the end of the next window to observe (ignored without an IMU)."""
