@@ -160,6 +160,8 @@ class GeometricSource:
         if self.places is None or share <= 0 or frame is None:
             return None
         described = kf.uv[np.isin(kf.ids, self.places.described(k))]
+        if len(described) < 2:  # no place of its own (a blank frame, or every track at the border)
+            return None
         matches = self.places.match(frame, kf.uv, before=k - self.config.odometry.window)
         best = max(matches, key=lambda m: len(m.rows), default=None)
         if best is None or len(best.rows) < max(share * len(described), 2):
