@@ -47,6 +47,7 @@ class LoopDetector:
     def __init__(self, config: LoopConfig = LoopConfig()) -> None:
         self.config = config
         self._ids: list[int] = []
+        self._row: dict[int, int] = {}  # keyframe -> its row of _desc
         self._desc = np.zeros((0, 0), dtype=np.float32)
 
     def __len__(self) -> int:
@@ -64,7 +65,12 @@ class LoopDetector:
         if len(self._ids) == len(self._desc):
             self._desc = np.concatenate([self._desc, np.zeros_like(self._desc)])
         self._desc[len(self._ids)] = d
+        self._row[kf] = len(self._ids)
         self._ids.append(kf)
+
+    def descriptor(self, kf: int) -> np.ndarray:
+        """The stored (L2-normalized) descriptor of keyframe ``kf``."""
+        return self._desc[self._row[kf]]
 
     @staticmethod
     def _normalized(descriptor: np.ndarray) -> np.ndarray:

@@ -106,6 +106,19 @@ class Places:
         if thumb is None or not len(self._tracks):
             return []
         rows, desc = self.describe(frame, uv)
+        return self._matches(thumb, rows, desc, usable, before)
+
+    def match_place(self, keyframe: int, before: int) -> list[PlaceMatch]:
+        """Keyframe ``keyframe``'s own place, as :meth:`add` described it, matched like a window
+        to the keyframes before ``before``; the matches' ``rows`` index :meth:`described`."""
+        if keyframe not in self._tracks:
+            return []
+        ids, desc = self._tracks[keyframe]
+        return self._matches(self._retrieval.descriptor(keyframe), np.arange(len(ids)), desc, None, before)
+
+    def _matches(self, thumb: np.ndarray, rows: np.ndarray, desc: np.ndarray,
+                 usable: Callable[[np.ndarray], np.ndarray] | None, before: int | None) -> list[PlaceMatch]:
+        """The retrieved keyframes' tracks matched to descriptors ``desc`` (of ``rows``)."""
         if len(rows) < 2:
             return []
         out = []

@@ -155,18 +155,17 @@ class GeometricSource:
         Appearance alone, where the poses cannot tell: a relocalisation that put the camera a
         little off, or a map that started after a loss and was never merged, sees an old view
         from a pose of its own."""
-        kf = self.odometry.keyframes[k]
-        frame = self._frames.get(kf.t_s)
-        if self.places is None or share <= 0 or frame is None:
+        if self.places is None or share <= 0:
             return None
-        described = kf.uv[np.isin(kf.ids, self.places.described(k))]
-        if len(described) < 2:  # no place of its own (a blank frame, or every track at the border)
-            return None
-        matches = self.places.match(frame, kf.uv, before=k - self.config.odometry.window)
+        ids = self.places.described(k)  # none without a place (a blank frame, or every track at the border)
+        matches = self.places.match_place(k, before=k - self.config.odometry.window)
         best = max(matches, key=lambda m: len(m.rows), default=None)
-        if best is None or len(best.rows) < max(share * len(described), 2):
+        if best is None or len(best.rows) < max(share * len(ids), 2):
             return None
-        return best.keyframe if np.all(_extent(kf.uv[best.rows]) >= spread * _extent(described)) else None
+        kf = self.odometry.keyframes[k]
+        row = {int(j): i for i, j in enumerate(kf.ids)}
+        uv = kf.uv[[row[int(j)] for j in ids]]
+        return best.keyframe if np.all(_extent(uv[best.rows]) >= spread * _extent(uv)) else None
 
     def add_imu(self, samples: ImuSamples) -> None:
         """IMU samples up to the end of the next window to observe (ignored without an IMU)."""
