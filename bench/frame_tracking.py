@@ -12,8 +12,9 @@ time (z-depth on the raw sensor grid, resampled onto the undistorted grid), back
 the ground-truth angular velocity over each window (the stand-in for a gyro or the current
 motion estimate).
 
-Beside them, the pipeline's own frames (``GeometricSource.frame``: counts, a sparse window with
-the previous window's events too, so that at gap 1 the two frames share events).
+Beside them, the pipeline's own frames (``GeometricSource.frame``: counts of at most 1 event per
+pixel, nearest the window's centre; on a very sparse stream with the previous window's events
+too, so that at gap 1 the two frames share events).
 
 Reported per sequence and configuration and gap: corners per pair, tracks surviving the FB
 check, median endpoint error (px), share within 1 px, and good tracks (within 1 px) per pair.
@@ -59,9 +60,9 @@ CONFIGS: dict[str, dict] = {
     "compensated s1": dict(kind="compensated", sigma=1.0),
     "compensated s2": dict(kind="compensated", sigma=2.0),
 }
-# the pipeline's own frames (GeometricSource.frame): counts, and a sparse window takes the previous
-# window's events too, so that consecutive frames share events
-PIPELINE = "pipeline frame (count s0.5, borrows)"
+# the pipeline's own frames (GeometricSource.frame): counts, at most 1 event per pixel; a very sparse
+# stream's frames take the previous window's events too, so that consecutive frames share events
+PIPELINE = "pipeline frame (count s0.5, borrows when sparse)"
 NAMES = (*CONFIGS, PIPELINE)
 GAPS = (1, 2)
 CORNERS = dict(maxCorners=400, qualityLevel=0.01, minDistance=5)

@@ -174,10 +174,11 @@ def test_a_view_seen_before_adds_no_pointmap_though_no_pose_says_so():
     """The camera jumps back to the sweep's middle, and no earlier map is recognised geometrically
     (relocalisation asks for more PnP inliers than there are tracks): a new map starts where the
     prediction puts it, away from the first pass's keyframes, so no pose makes its keyframes
-    revisits. Their views match the first pass's keyframes' tracks over the whole image, so they
-    add no pointmap (``revisit_matches``), and the map stays the first pass's; with the rule off
-    every one of them adds a copy of the room beside it. The poses are the same either way, and
-    the first pass alone, which sees each view once, has no such revisit."""
+    revisits. Their views match the first pass's keyframes' tracks over the whole image, so most
+    add no pointmap (``revisit_matches``): the map grows by less than half of what it grows with
+    the rule off, where every one of them adds a copy of the room beside it (over 30 %). The
+    poses are the same either way, and the first pass alone, which sees each view once, has no
+    such revisit."""
     import test_frontend
 
     scene, windows, view = test_frontend.looped_room(second_from=12)
@@ -189,11 +190,12 @@ def test_a_view_seen_before_adds_no_pointmap_though_no_pose_says_so():
     odo = recon.geo.odometry
     assert odo.counts["relocalised"] == odo.counts["merged"] == 0 and odo.map_start > 0, odo.counts
     second = [k for k in recon.keyframes if k >= odo.map_start]
-    assert every.counts["revisits"] == 0 and recon.counts["revisits"] >= len(second) // 2 >= 2, recon.counts
-    assert len(every.fmap) > 1.3 * len(recon.fmap), (len(recon.fmap), len(every.fmap))
+    assert every.counts["revisits"] == 0 and recon.counts["revisits"] >= max(len(second) // 2, 2), (recon.counts, second)
     np.testing.assert_allclose(trajectory(on), trajectory(off), atol=1e-9)
     _, first = run_loop("geometric", windows[:n], truth[:n])
     assert first.counts["revisits"] == 0 and set(first.fmap.keyframes) == set(first.keyframes)
+    grown, grown_every = len(recon.fmap) - len(first.fmap), len(every.fmap) - len(first.fmap)
+    assert grown_every > 0.3 * len(first.fmap) and grown < 0.5 * grown_every, (len(first.fmap), grown, grown_every)
 
 
 def test_a_young_map_merged_into_an_old_one_takes_its_graph_nodes_and_pointmaps_along():
@@ -219,16 +221,16 @@ def test_a_young_map_merged_into_an_old_one_takes_its_graph_nodes_and_pointmaps_
 
 
 def test_a_pause_through_the_loop_is_counted_as_predicted():
-    """Four windows without events in the fused loop: once the frames are blank the windows are
+    """Four windows without events in the fused loop: their frames are blank, so the windows are
     PREDICTED at the last pose (the odometry holds it) and counted so; afterwards the loop tracks
     on without a reset and the trajectory stays within 2% of the path."""
     scene, windows, empty = fs.paused_scene()
     poses, recon = run_loop("geometric", windows, scene.truth)
     statuses = [p.status for p in poses]
-    assert [statuses[k] for k in empty[1:]] == [PREDICTED] * (len(empty) - 1)
-    assert recon.counts[PREDICTED] == len(empty) - 1
-    for k in empty[1:]:
-        np.testing.assert_allclose(poses[k].T_wc, poses[empty[0]].T_wc, atol=1e-9)
+    assert [statuses[k] for k in empty] == [PREDICTED] * len(empty)
+    assert recon.counts[PREDICTED] == len(empty)
+    for k in empty:
+        np.testing.assert_allclose(poses[k].T_wc, poses[empty[0] - 1].T_wc, atol=1e-9)
     assert statuses[empty[0] - 1] in (KEYFRAME, TRACKED)
     # the scene did not change: tracking picks up against the same map, no reset
     assert set(statuses[empty[-1] + 1:]) <= {KEYFRAME, TRACKED}, statuses

@@ -2,9 +2,11 @@
 
 Needs no trained weights. Per window, :meth:`GeometricSource.frame` (keyframe-independent, so
 the runner's encoder thread makes it) builds an 8-bit event frame at sensor resolution on the
-undistorted grid from at least ``events_per_pixel`` events around the window's centre (with the
-previous window's events when the window alone has fewer: sparse sensors track far better with
-them); :meth:`GeometricSource.observe` tracks corners into it and runs the odometry. Between two
+undistorted grid from at most ``events_per_pixel`` events around the window's centre (fewer
+events smear less). On a very sparse stream (:class:`Sparse`) each frame takes the previous
+window's events too: its tracks live long enough for a slow camera to build parallax, though two
+frames that share events make KLT find only part of the motion, so denser streams do not;
+:meth:`GeometricSource.observe` tracks corners into it and runs the odometry. Between two
 keyframes the source states a relative pose with its noise (:meth:`factor`), and for each
 keyframe the landmarks it saw (:meth:`landmarks`).
 """
@@ -42,7 +44,8 @@ class GeometricConfig:
 
     frame_kind: str = "count"
     imu_frame_kind: str = "count"  # with an IMU ("compensated": its gyro turns each window's events to the centre time)
-    events_per_pixel: float = 1.0  # the frame holds at least this many events per pixel (from 2 windows at most)
+    events_per_pixel: float = 1.0  # the frame holds at most this many events per pixel (nearest the window's centre)
+    borrow_below: float = 0.18  # a stream with fewer events per pixel per window (running mean) borrows the previous window's
     rot_sigma: float = 0.003  # stated noise of a keyframe-to-keyframe rotation (rad)
     trans_sigma: float = 0.02  # ... of its translation, relative to the baseline plus the scene depth / 100
     scale_sigma: float = 0.02  # ... of its log scale (monocular scale drift per keyframe)
@@ -50,6 +53,30 @@ class GeometricConfig:
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     inertial: InertialConfig = field(default_factory=InertialConfig)
     relocalise: PlacesConfig = field(default_factory=PlacesConfig)
+
+
+@dataclass
+class Sparse:
+    """Whether a stream is too sparse for frames of one window's events: the running mean of its
+    windows' events per pixel below ``below``. The state changes only once the mean passes
+    ``hysteresis`` times ``below`` on the way back, so the frames do not flip between borrowing
+    and not (a frame that borrows after one that did not shares all that frame's events). Empty
+    windows (a pause) leave the mean as it was."""
+
+    below: float  # events per pixel per window
+    pixels: int
+    rate: float = 0.2  # weight of the newest window in the running mean
+    hysteresis: float = 1.25
+    mean: float | None = None
+    sparse: bool = False
+
+    def update(self, events: int) -> bool:
+        """Take a window of ``events``; whether its frame should borrow the previous window's."""
+        if events > 0:
+            x = events / self.pixels
+            self.mean = x if self.mean is None else (1 - self.rate) * self.mean + self.rate * x
+            self.sparse = self.mean < self.below * (self.hysteresis if self.sparse else 1.0)
+        return self.sparse
 
 
 class GeometricSource:
@@ -71,24 +98,26 @@ class GeometricSource:
         self.places = Places(config.relocalise) if config.relocalise.enabled else None
         self._frames: collections.OrderedDict[float, np.ndarray] = collections.OrderedDict()  # recent, by t_s
         self._placed = -1  # the last keyframe whose place was looked at
-        self._min_events = int(config.events_per_pixel * camera.width * camera.height)
+        self._max_events = int(config.events_per_pixel * camera.width * camera.height)
+        self._sparse = Sparse(config.borrow_below, camera.width * camera.height)
         self._previous: Events | None = None  # the encoder thread's last window
 
     # --- per window -----------------------------------------------------------------------
 
     def frame(self, window: EventWindow, imu: ImuSamples | None = None) -> np.ndarray:
-        """The window's event frame (uint8, sensor resolution, undistorted); with the window's
-        IMU samples, compensated by the gyro's mean rate (less the odometry's bias estimate)."""
+        """The window's event frame (uint8, sensor resolution, undistorted; on a sparse stream
+        with the previous window's events too); with the window's IMU samples, compensated by the
+        gyro's mean rate (less the odometry's bias estimate)."""
         ev, prev = window.events, self._previous
         self._previous = window.events
-        if len(ev) < self._min_events and prev is not None and len(prev):
+        if self._sparse.update(len(ev)) and prev is not None and len(prev):
             ev = Events.concatenate([prev, ev])
         t0, dt = window.t0_us, window.dt_us
-        if len(ev) > self._min_events:  # the events nearest the centre time
+        if len(ev) > self._max_events:  # the events nearest the centre time
             i = int(np.searchsorted(ev.t, window.t_ref_us))
-            a = min(max(0, i - self._min_events // 2), len(ev) - self._min_events)
-            ev = Events(ev.x[a:a + self._min_events], ev.y[a:a + self._min_events], ev.t[a:a + self._min_events],
-                        ev.p[a:a + self._min_events], ev.width, ev.height)
+            a = min(max(0, i - self._max_events // 2), len(ev) - self._max_events)
+            ev = Events(ev.x[a:a + self._max_events], ev.y[a:a + self._max_events], ev.t[a:a + self._max_events],
+                        ev.p[a:a + self._max_events], ev.width, ev.height)
         if len(ev):  # a span centred on the window's reference time, where a compensated frame is turned to
             half = max(window.t_ref_us - min(t0, int(ev.t[0])), max(window.t_end_us, int(ev.t[-1]) + 1) - window.t_ref_us)
             t0, dt = window.t_ref_us - half, 2 * half
