@@ -283,13 +283,18 @@ class FusedReconstruction:
         if self._covered(k) is not None or self.geo.seen_before(k, self.config.revisit_matches) is not None:
             self.counts["revisits"] += 1
             return
-        uv, z = self.geo.landmarks(k, self.grid)
+        uv, z, sigma = self._landmarks(k)
         vox = self._recent.get(odo.t_s) if self.net is not None else None
         previous = [(p, self._encodings.get(p), self.fmap.keyframe(p)[0] if self.fmap is not None and p in self.fmap
                      else None) for p in prev[-self.config.covisibility:]]
         if self._densifier is None:
             self._densifier = ThreadPoolExecutor(max_workers=1, thread_name_prefix="keyframe-densify")
-        self._pending = (k, self._densifier.submit(self._densify, uv, z, vox, previous))
+        self._pending = (k, self._densifier.submit(self._densify, uv, z, sigma, vox, previous))
+
+    def _landmarks(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Keyframe ``k``'s landmarks on the depth grid: pixels, depth and log-depth error."""
+        uv, z, parallax = self.geo.landmarks(k, self.grid)
+        return uv, z, densify.log_depth_sigma(parallax, float(self.geo.K[0, 0]), self.config.densify)
 
     def _covered(self, k: int) -> int | None:
         """An older keyframe of the map (not among the odometry's window before ``k``) that sees
@@ -377,22 +382,23 @@ class FusedReconstruction:
         self.graph.transform(G, nodes)
         self._place(nodes)
 
-    def _densify(self, uv: np.ndarray, z: np.ndarray, vox: np.ndarray | None,
+    def _densify(self, uv: np.ndarray, z: np.ndarray, sigma: np.ndarray, vox: np.ndarray | None,
                  previous: list[tuple[int, Any, np.ndarray | None]]) -> _Densified:
-        """A keyframe's pointmap (its frame, world units) from its landmarks ``uv``, ``z`` on the
-        grid and, with ``vox``, the network's depth; Event3R's relative poses to the ``previous``
+        """A keyframe's pointmap (its frame, world units) from its landmarks ``uv``, ``z`` (log-depth
+        errors ``sigma``) on the grid and, with ``vox``, the network's depth; Event3R's relative poses to the ``previous``
         keyframes ``(id, encoding, pointmap)``. Runs on the densifying thread: reads no state
         that the loop changes."""
         W, H = self.size
         if vox is None:
-            return _Densified(*densify.to_pointmap(densify.landmark_depth((H, W), uv, z, self.config.densify), self.K))
+            return _Densified(*densify.to_pointmap(densify.landmark_depth((H, W), uv, z, self.config.densify, sigma),
+                                                   self.K))
         enc = self.net.encode(vox)
         pairs = {p: self.net.pair(enc_p, enc) for p, enc_p, _ in previous if enc_p is not None}
         if pairs:
             net_pts = pairs[max(pairs)][1].pts1  # order (k, latest p): k's points in k's frame
         else:
             net_pts = self.net.pair(enc, enc)[0].pts1
-        corrected = densify.correct_depth(net_pts[..., 2], uv, z, self.config.densify)
+        corrected = densify.correct_depth(net_pts[..., 2], uv, z, self.config.densify, sigma)
         net_depth = None
         if np.isfinite(corrected.scale):
             net_depth = net_pts[..., 2].astype(np.float32)
@@ -414,11 +420,11 @@ class FusedReconstruction:
         if self.fmap is None or k not in self.fmap:
             return
         W, H = self.size
-        uv, z = self.geo.landmarks(k, self.grid)
+        uv, z, sigma = self._landmarks(k)
         if self.net is None:
-            corrected = densify.landmark_depth((H, W), uv, z, self.config.densify)
+            corrected = densify.landmark_depth((H, W), uv, z, self.config.densify, sigma)
         elif k in self._net_depth:
-            corrected = densify.correct_depth(self._net_depth[k], uv, z, self.config.densify)
+            corrected = densify.correct_depth(self._net_depth[k], uv, z, self.config.densify, sigma)
             if not np.isfinite(corrected.scale):
                 return
             self._depth_sigma[k] = corrected.network_sigma

@@ -6,8 +6,10 @@ Landmarks arrive as pixels on the keyframe's depth grid with their depth. The ne
 first brought to the landmarks' scale (the median ratio: one scale per keyframe, which is how the
 two sources agree). Then, in log depth, each pixel fuses two estimates by their precision:
 
-* the landmarks around it, spread by a Gaussian kernel: their kernel weight ``w`` (about the
-  number of landmarks within the kernel) over a landmark's error ``landmark_sigma``;
+* the landmarks around it, spread by a Gaussian kernel, each weighted by its own log-depth
+  error: ``landmark_sigma`` at best, more where it was triangulated from little parallax
+  (:func:`log_depth_sigma`: a track's pixel error over the angle). Their weight ``w`` is about the
+  number of well-measured landmarks within the kernel;
 * the network's depth, with the error it shows on this keyframe: the robust spread of its
   residuals at the landmarks, less the landmarks' own (``min_network_sigma`` at least).
 
@@ -34,7 +36,8 @@ class DensifyConfig:
     """How landmarks correct a dense depth map."""
 
     sigma_px: float = 6.0  # kernel width on the depth grid (pixels)
-    landmark_sigma: float = 0.05  # a landmark's log-depth error
+    landmark_sigma: float = 0.05  # a landmark's log-depth error, at best
+    track_px: float = 1.0  # a track's pixel error (sensor pixels): its landmark's log-depth error is this over the parallax
     min_network_sigma: float = 0.01  # the network's log-depth error is learned per keyframe, at least this
     min_landmarks: int = 5  # fewer: the keyframe's scale cannot be measured
     min_weight: float = 0.5  # landmarks alone give a pixel depth where their kernel weight reaches this
@@ -52,15 +55,23 @@ class CorrectedDepth:
     network_sigma: float = float("nan")  # the network's log-depth error on this keyframe (NaN: not measured)
 
 
-def _splat(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sum of ``values`` and count per nearest pixel."""
+def log_depth_sigma(parallax: np.ndarray, focal_px: float, config: DensifyConfig = DensifyConfig()) -> np.ndarray:
+    """Each landmark's log-depth error from the ``parallax`` (rad) it was measured from: a ray's
+    error (``track_px`` over the focal length) over the angle, ``landmark_sigma`` at least."""
+    ray = config.track_px / focal_px
+    return np.maximum(config.landmark_sigma, ray / np.maximum(np.asarray(parallax, np.float64), 1e-6))
+
+
+def _splat(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray, weights: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted sum of ``values`` and sum of ``weights`` per nearest pixel."""
     H, W = shape
     u = np.rint(uv[:, 0]).astype(np.int64)
     v = np.rint(uv[:, 1]).astype(np.int64)
     ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
     idx = v[ok] * W + u[ok]
-    total = np.bincount(idx, values[ok], minlength=H * W).reshape(H, W)
-    count = np.bincount(idx, minlength=H * W).reshape(H, W).astype(np.float64)
+    total = np.bincount(idx, weights[ok] * values[ok], minlength=H * W).reshape(H, W)
+    count = np.bincount(idx, weights[ok], minlength=H * W).reshape(H, W)
     return total, count
 
 
@@ -82,30 +93,39 @@ def _plausible(z: np.ndarray, config: DensifyConfig) -> np.ndarray:
     return ok & (np.abs(logz - med) <= config.max_deviation * sigma)
 
 
-def _kernel_sums(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray, sigma_px: float
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Gaussian-kernel weight of the points around each pixel (1 at a point's own pixel) and the
-    same sum of their ``values``."""
-    total, count = _splat(shape, uv, values)
+def _kernel_sums(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray, sigma_px: float,
+                 weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian-kernel sum of the points' ``weights`` (1 each if None) around each pixel (a point's
+    own weight at its pixel) and the same sum of their weighted ``values``."""
+    total, count = _splat(shape, uv, values, np.ones(len(values)) if weights is None else weights)
     norm = 2 * np.pi * sigma_px * sigma_px
     return (gaussian_filter(count, sigma_px, mode="constant") * norm,
             gaussian_filter(total, sigma_px, mode="constant") * norm)
 
 
-def landmark_depth(shape: tuple[int, int], uv: np.ndarray, z: np.ndarray, config: DensifyConfig = DensifyConfig()
-                   ) -> CorrectedDepth:
-    """Semi-dense depth from landmarks alone: the kernel-weighted (log) depth of the landmarks
-    around each pixel, where their weight passes ``min_weight``; nothing elsewhere."""
+def _weights(sigma: np.ndarray | None, keep: np.ndarray, config: DensifyConfig) -> np.ndarray | None:
+    """The kept landmarks' weights: how many landmarks of error ``landmark_sigma`` each is worth."""
+    return None if sigma is None else (config.landmark_sigma / np.asarray(sigma, np.float64)[keep]) ** 2
+
+
+def landmark_depth(shape: tuple[int, int], uv: np.ndarray, z: np.ndarray, config: DensifyConfig = DensifyConfig(),
+                   sigma: np.ndarray | None = None) -> CorrectedDepth:
+    """Semi-dense depth from landmarks alone (log-depth errors ``sigma``, ``landmark_sigma`` each
+    if None): the kernel- and precision-weighted (log) depth of the landmarks around each pixel,
+    where their kernel weight (as many) passes ``min_weight``; nothing elsewhere."""
     keep = _plausible(z, config)
-    w, r = _kernel_sums(shape, uv[keep], np.log(z[keep]), config.sigma_px)
-    ok = w >= config.min_weight
+    log_z = np.log(z[keep])
+    count, _ = _kernel_sums(shape, uv[keep], log_z, config.sigma_px)
+    w, r = _kernel_sums(shape, uv[keep], log_z, config.sigma_px, _weights(sigma, keep, config))
+    ok = (count >= config.min_weight) & (w > 0)
     depth = np.where(ok, np.exp(r / np.where(ok, w, 1.0)), np.nan)
     return CorrectedDepth(depth, np.where(ok, 1.0 + w, 0.0), float("nan"), int(keep.sum()))
 
 
-def correct_depth(net_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, config: DensifyConfig = DensifyConfig()
-                  ) -> CorrectedDepth:
-    """The network's ``net_depth (H, W)`` corrected by landmarks at pixels ``uv (N, 2)`` with depth ``z``.
+def correct_depth(net_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, config: DensifyConfig = DensifyConfig(),
+                  sigma: np.ndarray | None = None) -> CorrectedDepth:
+    """The network's ``net_depth (H, W)`` corrected by landmarks at pixels ``uv (N, 2)`` with depth
+    ``z`` and log-depth errors ``sigma`` (``landmark_sigma`` each if None).
 
     With too few landmarks the depth is returned as it is (scale NaN): the caller chains the scale
     from elsewhere (e.g. the previous keyframe).
@@ -124,7 +144,7 @@ def correct_depth(net_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, config: 
     sl = config.landmark_sigma
     residual = log_z - np.log(scale * at[keep])  # its variance: the network's error and the landmarks'
     sn = float(np.sqrt(max(_robust_sigma(residual) ** 2 - sl**2, config.min_network_sigma**2)))
-    w, w_log_z = _kernel_sums((H, W), uv[keep], log_z, config.sigma_px)
+    w, w_log_z = _kernel_sums((H, W), uv[keep], log_z, config.sigma_px, _weights(sigma, keep, config))
     with np.errstate(invalid="ignore", divide="ignore"):
         landmarks = np.where(w > 0, w_log_z / np.where(w > 0, w, 1.0), 0.0)
         network = np.log(scale * net)

@@ -274,6 +274,7 @@ class Odometry:
         self.keyframes: dict[int, OdoKeyframe] = {}
         self.landmarks: dict[int, np.ndarray] = {}  # track id -> world point
         self.retired: dict[int, np.ndarray] = {}  # landmarks of maps given up on LOST (their keyframes keep them)
+        self._angles: dict[int, float] = {}  # track id -> the angle (rad) its landmark was triangulated from
         self.counts = {s: 0 for s in (INIT, ROTATION, TRACKED, KEYFRAME, HELD, LOST, RELOCALISED, MERGED)}
         self._young = False  # the current map started after a LOST that no relocalisation recovered
         self._merge_try: tuple[int, Sim3] | None = None  # (map start, G): a young map's last placement in an earlier one
@@ -626,6 +627,7 @@ class Odometry:
         # scale the new map about the reference camera
         T_cur[:3, 3] = T_ref[:3, 3] + scale * (T_cur[:3, 3] - T_ref[:3, 3])
         X = T_ref[:3, 3] + scale * (X - T_ref[:3, 3])
+        self._remember_angles(common[good], ang[good])
         return frame, T_cur, inl, common, {int(j): x for j, x in zip(common[good], X[good])}
 
     def _homography_motion(self, H: np.ndarray, ransac: np.ndarray, T_ref: np.ndarray, f0: np.ndarray,
@@ -988,7 +990,15 @@ class Odometry:
         good = (Xa[:, 2] > 0) & (Xb[:, 2] > 0) & (ang > np.radians(min_angle_deg)) & (err < c.max_reprojection_px)
         for j, x in zip(ids[good], X[good]):
             self.landmarks[int(j)] = x
+        self._remember_angles(ids[good], ang[good])
         return good
+
+    def _remember_angles(self, ids: np.ndarray, angles: np.ndarray) -> None:
+        """Keep each new landmark's triangulation angle (:meth:`parallax`); the angles of landmarks
+        gone from the map are dropped once they are as many as the map's."""
+        self._angles.update(zip(ids.tolist(), angles.tolist()))
+        if len(self._angles) > 2 * (len(self.landmarks) + len(self.retired)) + 1000:
+            self._angles = {j: a for j, a in self._angles.items() if j in self.landmarks or j in self.retired}
 
     def _local_bundle(self, n: int, chain: list[int] | None = None, first_bias_prior: bool = False) -> list[int]:
         """Bundle adjustment over the window's keyframes (or over ``chain``); removes observations
@@ -1127,6 +1137,25 @@ class Odometry:
             return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3))
         X = np.stack([x for x in found if x is not None])
         return kfr.ids[sel], kfr.uv[sel], _in_camera(kfr.T_wc, X) / kfr.unit
+
+    def parallax(self, k: int, ids: np.ndarray) -> np.ndarray:
+        """How well the depths of keyframe ``k``'s landmarks ``ids`` are measured: the widest angle
+        (rad) at each between the rays to ``k`` and to a keyframe within ``window`` of it that saw it,
+        or the angle it was triangulated from when that is wider (a track's first pose, not a
+        keyframe)."""
+        found = [self.landmarks.get(int(j), self.retired.get(int(j))) for j in ids]
+        X = np.stack([np.full(3, np.nan) if x is None else x for x in found]) if len(ids) else np.zeros((0, 3))
+        best = np.array([self._angles.get(int(j), 0.0) for j in ids])
+        to_k = self.keyframes[k].T_wc[:3, 3] - X
+        to_k /= np.linalg.norm(to_k, axis=1, keepdims=True)
+        for m, kfm in self.keyframes.items():
+            seen = np.isin(ids, kfm.ids) if m != k and abs(m - k) <= self.config.window else None
+            if seen is None or not seen.any():
+                continue
+            to_m = kfm.T_wc[:3, 3] - X[seen]
+            cos = np.sum(to_m * to_k[seen], axis=1) / np.linalg.norm(to_m, axis=1)
+            best[seen] = np.maximum(best[seen], np.arccos(np.clip(cos, -1.0, 1.0)))
+        return np.nan_to_num(best)
 
     def relative_sim(self, a: int, T_wc: np.ndarray | int) -> Sim3:
         """``S_ab`` between keyframe ``a`` and a keyframe id or a pose, in ``a``'s own unit

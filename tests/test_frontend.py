@@ -628,7 +628,7 @@ def test_geometric_source_tracks_the_event_scene():
         assert cos > np.cos(np.radians(15)), (a, b, np.degrees(np.arccos(cos)))
         assert fs.rotation_deg(S.R, rel[:3, :3]) < 0.3
     grid = fs.event_camera().fit(*fs.GRID_SIZE)
-    uv, z = src.landmarks(kfs[-1], grid)
+    uv, z, parallax = src.landmarks(kfs[-1], grid)
     assert len(z) > 30 and np.all(z > 0) and np.isfinite(src.median_depth(kfs[-1]))
     assert uv[:, 0].min() > -1 and uv[:, 0].max() < fs.GRID_SIZE[0] and uv[:, 1].max() < fs.GRID_SIZE[1]
 

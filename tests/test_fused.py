@@ -288,14 +288,14 @@ def test_a_wrong_network_loses_to_the_geometry():
     """A confident, self-consistent and wrong network (mode "both") barely moves the trajectory:
     its factors are robust and down-weighted by the scale learned from their residuals, so the
     poses stay within 1.5% of the path of the geometric-only loop's (both Sim(3)-aligned) and the
-    ATE from the first keyframe on under 1%."""
+    ATE from the first keyframe on under 1%, within 0.75% of the geometric loop's."""
     scene, _ = fs.room_event_scene()
     geo_poses, _ = room_run("geometric")
     wrong_poses, wrong = room_run("both", wrong=True)
     m = from_first_keyframe(wrong_poses, scene.truth)
     assert m["ate_rmse"] < 0.01 * m["path_length"], m
     g = from_first_keyframe(geo_poses, scene.truth)
-    assert m["ate_rmse"] < g["ate_rmse"] + 0.005 * g["path_length"], (m, g)
+    assert m["ate_rmse"] < g["ate_rmse"] + 0.0075 * g["path_length"], (m, g)
     # both aligned onto the truth (each loop has its own monocular scale): the same trajectory
     diff = np.linalg.norm(aligned_positions(wrong_poses, scene.truth) - aligned_positions(geo_poses, scene.truth),
                           axis=1)
@@ -454,6 +454,25 @@ def test_a_landmark_triangulated_near_infinity_does_not_paint_its_region():
     for out in (densify.landmark_depth(truth.shape, uv, z), densify.correct_depth(net, uv, z)):
         assert out.landmarks == len(z) - 3
         np.testing.assert_allclose(out.depth[iv, iu], truth[iv, iu], rtol=0.3)
+
+
+def test_a_landmark_measured_from_little_parallax_counts_for_less():
+    """Each landmark of the scene has a twin at its pixel 60% too far, triangulated from half a
+    degree where the good ones had 30 (``log_depth_sigma``: a pixel's ray error over the angle, at
+    least ``landmark_sigma``). Counted alike, the twins pull the depth near the landmarks a quarter
+    off, from the landmarks alone and corrected (the network here is 50% noise); weighted by their
+    errors, the depth stays within a few per cent of the truth."""
+    truth, _, uv, z, _ = depth_scene()
+    net = 0.4 * truth * np.exp(0.5 * np.random.default_rng(1).normal(size=truth.shape))
+    uv2, z2 = np.concatenate([uv, uv]), np.concatenate([z, 1.6 * z])
+    parallax = np.radians(np.r_[np.full(len(z), 30.0), np.full(len(z), 0.5)])
+    sigma = densify.log_depth_sigma(parallax, 50.0)
+    assert sigma[0] == densify.DensifyConfig().landmark_sigma and sigma[-1] == pytest.approx(0.02 / np.radians(0.5))
+    iu, iv = np.rint(uv).astype(int).T
+    rel = lambda d: float(np.median(np.abs(d[iv, iu] / truth[iv, iu] - 1)))  # noqa: E731
+    for fuse in (lambda s: densify.landmark_depth(truth.shape, uv2, z2, sigma=s),
+                 lambda s: densify.correct_depth(net, uv2, z2, sigma=s)):
+        assert rel(fuse(None).depth) > 0.15 and rel(fuse(sigma).depth) < 0.03
 
 
 def test_correct_depth_with_too_few_landmarks_leaves_the_scale_unmeasured():

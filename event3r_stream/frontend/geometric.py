@@ -212,13 +212,14 @@ class GeometricSource:
         sig_t = c.trans_sigma * (float(np.linalg.norm(S.t)) + 0.01 * (depth if np.isfinite(depth) else 1.0))
         return S, np.array([c.rot_sigma] * 3 + [max(sig_t, 1e-4)] * 3 + [c.scale_sigma])
 
-    def landmarks(self, k: int, grid: GridFit) -> tuple[np.ndarray, np.ndarray]:
-        """Keyframe ``k``'s landmarks on a depth grid: pixels ``(N, 2)`` (grid coordinates) and depth."""
-        _, uv, X = self.odometry.keyframe_landmarks(k)
+    def landmarks(self, k: int, grid: GridFit) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Keyframe ``k``'s landmarks on a depth grid: pixels ``(N, 2)`` (grid coordinates), depth,
+        and the parallax (rad) their depth was measured from (:meth:`Odometry.parallax`)."""
+        ids, uv, X = self.odometry.keyframe_landmarks(k)
         if not len(uv):
-            return np.zeros((0, 2)), np.zeros(0)
+            return np.zeros((0, 2)), np.zeros(0), np.zeros(0)
         gu, gv = grid.apply(uv[:, 0], uv[:, 1])
-        return np.stack([gu, gv], axis=1), X[:, 2]
+        return np.stack([gu, gv], axis=1), X[:, 2], self.odometry.parallax(k, ids)
 
     def median_depth(self, k: int) -> float:
         """Median landmark depth of keyframe ``k`` (NaN without landmarks)."""
