@@ -685,6 +685,33 @@ def test_only_a_sparse_stream_frames_each_window_with_the_previous_ones_events()
         assert borrowed[k].sum() > 1.3 * own[k].sum(), k
 
 
+def test_with_an_imu_a_sparse_streams_frames_are_turned_by_the_gyro():
+    """With an IMU, the frames of a sparse stream (two windows' events) are turned by the gyro to
+    the window's centre time (``sparse_imu_frame_kind = "compensated"``): under a fast turn they
+    differ from uncompensated ones. A dense stream's frames stay ``imu_frame_kind``'s (counts), as
+    without a gyro."""
+    from event3r_stream.imu import ImuCalibration, ImuSamples
+
+    _, windows = fs.room_event_scene()
+    windows = windows[:4]
+
+    def frames(ws, **config):
+        src = GeometricSource(fs.event_camera(), GeometricConfig(**config), imu=ImuCalibration())
+        out = []
+        for w in ws:
+            t = np.arange(w.t0_us, w.t_end_us, 1000, dtype=np.int64)
+            turn = ImuSamples(t, np.tile([0.0, 0.0, 9.81], (len(t), 1)), np.tile([0.0, 2.0, 0.0], (len(t), 1)))
+            out.append(src.frame(w, turn))
+        return out
+
+    sparse = [_thinned(w, 10) for w in windows]
+    turned, plain = frames(sparse), frames(sparse, sparse_imu_frame_kind="count")
+    assert all(not np.array_equal(a, b) for a, b in zip(turned[1:], plain[1:]))
+    assert all(np.array_equal(a, b) for a, b in zip(frames(windows), frames(windows, sparse_imu_frame_kind="count")))
+    no_gyro = GeometricSource(fs.event_camera())
+    assert all(np.array_equal(a, no_gyro.frame(w)) for a, w in zip(frames(windows), windows))
+
+
 def test_sparse_is_a_running_mean_with_hysteresis():
     """A stream is sparse once its running mean of events per pixel drops under ``below``, and
     dense again only once it passes ``hysteresis`` times that: windows that straddle the

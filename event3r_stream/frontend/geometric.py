@@ -5,7 +5,8 @@ the runner's encoder thread makes it) builds an 8-bit event frame at sensor reso
 undistorted grid from at most ``events_per_pixel`` events around the window's centre (fewer
 events smear less). On a very sparse stream (:class:`Sparse`) each frame takes the previous
 window's events too: its tracks live long enough for a slow camera to build parallax, though two
-frames that share events make KLT find only part of the motion, so denser streams do not;
+frames that share events make KLT find only part of the motion, so denser streams do not (with
+an IMU, such frames are turned by the gyro to the window's centre time: ``sparse_imu_frame_kind``);
 :meth:`GeometricSource.observe` tracks corners into it and runs the odometry. Between two
 keyframes the source states a relative pose with its noise (:meth:`factor`), and for each
 keyframe the landmarks it saw (:meth:`landmarks`).
@@ -44,6 +45,7 @@ class GeometricConfig:
 
     frame_kind: str = "count"
     imu_frame_kind: str = "count"  # with an IMU ("compensated": its gyro turns each window's events to the centre time)
+    sparse_imu_frame_kind: str = "compensated"  # ... on a sparse stream, whose frames span two windows
     events_per_pixel: float = 1.0  # the frame holds at most this many events per pixel (nearest the window's centre)
     borrow_below: float = 0.18  # a stream with fewer events per pixel per window (running mean) borrows the previous window's
     rot_sigma: float = 0.003  # stated noise of a keyframe-to-keyframe rotation (rad)
@@ -92,6 +94,8 @@ class GeometricSource:
         inertial = Inertial(imu, config.inertial) if imu is not None and config.inertial.enabled else None
         kind = config.frame_kind if inertial is None else config.imu_frame_kind
         self.frames = EventFrames(camera, kind=kind, rectify_map=rectify_map)
+        self._sparse_frames = self.frames if inertial is None or config.sparse_imu_frame_kind == kind \
+            else EventFrames(camera, kind=config.sparse_imu_frame_kind, rectify_map=rectify_map)
         self.K = self.frames.camera.K
         self.tracker = FeatureTracker(config.tracker)
         self.odometry = Odometry(self.K, config.odometry, inertial=inertial)
@@ -110,7 +114,8 @@ class GeometricSource:
         gyro's mean rate (less the odometry's bias estimate)."""
         ev, prev = window.events, self._previous
         self._previous = window.events
-        if self._sparse.update(len(ev)) and prev is not None and len(prev):
+        sparse = self._sparse.update(len(ev))
+        if sparse and prev is not None and len(prev):
             ev = Events.concatenate([prev, ev])
         t0, dt = window.t0_us, window.dt_us
         if len(ev) > self._max_events:  # the events nearest the centre time
@@ -121,7 +126,7 @@ class GeometricSource:
         if len(ev):  # a span centred on the window's reference time, where a compensated frame is turned to
             half = max(window.t_ref_us - min(t0, int(ev.t[0])), max(window.t_end_us, int(ev.t[-1]) + 1) - window.t_ref_us)
             t0, dt = window.t_ref_us - half, 2 * half
-        return self.frames(ev, t0, dt, self._angular_velocity(imu))
+        return (self._sparse_frames if sparse else self.frames)(ev, t0, dt, self._angular_velocity(imu))
 
     def _angular_velocity(self, imu: ImuSamples | None) -> np.ndarray | None:
         """The camera's mean angular velocity over the samples (None without samples or IMU)."""
