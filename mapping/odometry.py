@@ -1148,8 +1148,9 @@ class Odometry:
         best = np.array([self._angles.get(int(j), 0.0) for j in ids])
         to_k = self.keyframes[k].T_wc[:3, 3] - X
         to_k /= np.linalg.norm(to_k, axis=1, keepdims=True)
-        for m, kfm in self.keyframes.items():
-            seen = np.isin(ids, kfm.ids) if m != k and abs(m - k) <= self.config.window else None
+        for m in range(k - self.config.window, k + self.config.window + 1):
+            kfm = self.keyframes.get(m)
+            seen = np.isin(ids, kfm.ids) if kfm is not None and m != k else None
             if seen is None or not seen.any():
                 continue
             to_m = kfm.T_wc[:3, 3] - X[seen]
