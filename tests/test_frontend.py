@@ -666,8 +666,9 @@ def _thinned(window: EventWindow, keep: int) -> EventWindow:
 def test_only_a_sparse_stream_frames_each_window_with_the_previous_ones_events():
     """The room scene holds 0.6-0.8 events per pixel a window: each frame is drawn from its own
     window's events alone, as a source that never borrows draws it. Thinned to a tenth (under
-    ``borrow_below``) every frame after the first also shows the previous window's events: the
-    pixels of the two frames that do not borrow, together."""
+    ``borrow_below``) every frame after the first also shows the later half of the previous
+    window's events (``borrow_share``): more pixels than its own, within those of the two frames
+    that do not borrow, together; all of them with ``borrow_share = 1``."""
     _, windows = fs.room_event_scene()
     windows = windows[:6]
     lonely = GeometricConfig(borrow_below=0.0)
@@ -680,9 +681,11 @@ def test_only_a_sparse_stream_frames_each_window_with_the_previous_ones_events()
     sparse = [_thinned(w, 10) for w in windows]
     own, borrowed = frames(sparse, lonely), frames(sparse)
     assert np.array_equal(own[0], borrowed[0])
+    everything = frames(sparse, GeometricConfig(borrow_share=1.0))
     for k in range(1, len(sparse)):
-        assert np.array_equal(borrowed[k], own[k] | own[k - 1]), k
-        assert borrowed[k].sum() > 1.3 * own[k].sum(), k
+        assert np.array_equal(everything[k], own[k] | own[k - 1]), k
+        assert np.all(borrowed[k] >= own[k]) and np.all(borrowed[k] <= everything[k]), k
+        assert everything[k].sum() > borrowed[k].sum() > 1.15 * own[k].sum(), k
 
 
 def test_with_an_imu_a_sparse_streams_frames_are_turned_by_the_gyro():

@@ -3,10 +3,11 @@
 Needs no trained weights. Per window, :meth:`GeometricSource.frame` (keyframe-independent, so
 the runner's encoder thread makes it) builds an 8-bit event frame at sensor resolution on the
 undistorted grid from at most ``events_per_pixel`` events around the window's centre (fewer
-events smear less). On a very sparse stream (:class:`Sparse`) each frame takes the previous
-window's events too: its tracks live long enough for a slow camera to build parallax, though two
-frames that share events make KLT find only part of the motion, so denser streams do not (with
-an IMU, such frames are turned by the gyro to the window's centre time: ``sparse_imu_frame_kind``);
+events smear less). On a very sparse stream (:class:`Sparse`) each frame takes the later half of
+the previous window's events too (``borrow_share``): its tracks live long enough for a slow
+camera to build parallax, though two frames that share events make KLT find only part of the
+motion, so denser streams do not (with an IMU, such frames are turned by the gyro to the
+window's centre time: ``sparse_imu_frame_kind``);
 :meth:`GeometricSource.observe` tracks corners into it and runs the odometry. Between two
 keyframes the source states a relative pose with its noise (:meth:`factor`), and for each
 keyframe the landmarks it saw (:meth:`landmarks`).
@@ -48,6 +49,7 @@ class GeometricConfig:
     sparse_imu_frame_kind: str = "compensated"  # ... on a sparse stream, whose frames span two windows
     events_per_pixel: float = 1.0  # the frame holds at most this many events per pixel (nearest the window's centre)
     borrow_below: float = 0.18  # a stream with fewer events per pixel per window (running mean) borrows the previous window's
+    borrow_share: float = 0.5  # ... latest events, this share of them
     rot_sigma: float = 0.003  # stated noise of a keyframe-to-keyframe rotation (rad)
     trans_sigma: float = 0.02  # ... of its translation, relative to the baseline plus the scene depth / 100
     scale_sigma: float = 0.02  # ... of its log scale (monocular scale drift per keyframe)
@@ -116,7 +118,8 @@ class GeometricSource:
         self._previous = window.events
         sparse = self._sparse.update(len(ev))
         if sparse and prev is not None and len(prev):
-            ev = Events.concatenate([prev, ev])
+            a = len(prev) - int(round(self.config.borrow_share * len(prev)))
+            ev = Events.concatenate([Events(prev.x[a:], prev.y[a:], prev.t[a:], prev.p[a:], prev.width, prev.height), ev])
         t0, dt = window.t0_us, window.dt_us
         if len(ev) > self._max_events:  # the events nearest the centre time
             i = int(np.searchsorted(ev.t, window.t_ref_us))
