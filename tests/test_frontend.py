@@ -630,6 +630,8 @@ def test_geometric_source_tracks_the_event_scene():
     grid = fs.event_camera().fit(*fs.GRID_SIZE)
     uv, z, parallax = src.landmarks(kfs[-1], grid)
     assert len(z) > 30 and np.all(z > 0) and np.isfinite(src.median_depth(kfs[-1]))
+    # each was triangulated from half a degree at least (a map's start); views of a room stay under 30
+    assert parallax.shape == z.shape and np.all(parallax > np.radians(0.49)) and np.all(parallax < np.radians(30))
     assert uv[:, 0].min() > -1 and uv[:, 0].max() < fs.GRID_SIZE[0] and uv[:, 1].max() < fs.GRID_SIZE[1]
 
 

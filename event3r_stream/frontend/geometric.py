@@ -46,7 +46,7 @@ class GeometricConfig:
 
     frame_kind: str = "count"
     imu_frame_kind: str = "count"  # with an IMU ("compensated": its gyro turns each window's events to the centre time)
-    sparse_imu_frame_kind: str = "compensated"  # ... on a sparse stream, whose frames span two windows
+    sparse_imu_frame_kind: str = "compensated"  # ... on a sparse stream, whose frames reach into the previous window
     events_per_pixel: float = 1.0  # the frame holds at most this many events per pixel (nearest the window's centre)
     borrow_below: float = 0.18  # a stream with fewer events per pixel per window (running mean) borrows the previous window's
     borrow_share: float = 0.5  # ... latest events, this share of them
@@ -64,8 +64,8 @@ class Sparse:
     """Whether a stream is too sparse for frames of one window's events: the running mean of its
     windows' events per pixel below ``below``. The state changes only once the mean passes
     ``hysteresis`` times ``below`` on the way back, so the frames do not flip between borrowing
-    and not (a frame that borrows after one that did not shares all that frame's events). Empty
-    windows (a pause) leave the mean as it was."""
+    and not (a frame that borrows after one that did not shares that frame's latest events
+    while holding more of its own). Empty windows (a pause) leave the mean as it was."""
 
     below: float  # events per pixel per window
     pixels: int
@@ -112,8 +112,8 @@ class GeometricSource:
 
     def frame(self, window: EventWindow, imu: ImuSamples | None = None) -> np.ndarray:
         """The window's event frame (uint8, sensor resolution, undistorted; on a sparse stream
-        with the previous window's events too); with the window's IMU samples, compensated by the
-        gyro's mean rate (less the odometry's bias estimate)."""
+        with the previous window's latest events too); with the window's IMU samples, compensated
+        by the gyro's mean rate (less the odometry's bias estimate)."""
         ev, prev = window.events, self._previous
         self._previous = window.events
         sparse = self._sparse.update(len(ev))
