@@ -115,8 +115,10 @@ def landmark_depth(shape: tuple[int, int], uv: np.ndarray, z: np.ndarray, config
     where their kernel weight (as many) passes ``min_weight``; nothing elsewhere."""
     keep = _plausible(z, config)
     log_z = np.log(z[keep])
-    count, _ = _kernel_sums(shape, uv[keep], log_z, config.sigma_px)
-    w, r = _kernel_sums(shape, uv[keep], log_z, config.sigma_px, _weights(sigma, keep, config))
+    count, r = _kernel_sums(shape, uv[keep], log_z, config.sigma_px)
+    w = count
+    if sigma is not None:
+        w, r = _kernel_sums(shape, uv[keep], log_z, config.sigma_px, _weights(sigma, keep, config))
     ok = (count >= config.min_weight) & (w > 0)
     depth = np.where(ok, np.exp(r / np.where(ok, w, 1.0)), np.nan)
     return CorrectedDepth(depth, np.where(ok, 1.0 + w, 0.0), float("nan"), int(keep.sum()))

@@ -660,9 +660,7 @@ def test_a_pause_with_no_events_holds_the_pose():
 
 def _thinned(window: EventWindow, keep: int) -> EventWindow:
     """``window`` with every ``keep``-th event only."""
-    e = window.events
-    ev = Events(e.x[::keep], e.y[::keep], e.t[::keep], e.p[::keep], e.width, e.height)
-    return EventWindow(ev, window.t0_us, window.dt_us, window.index)
+    return EventWindow(window.events[::keep], window.t0_us, window.dt_us, window.index)
 
 
 def test_only_a_sparse_stream_frames_each_window_with_the_previous_ones_events():

@@ -118,14 +118,12 @@ class GeometricSource:
         self._previous = window.events
         sparse = self._sparse.update(len(ev))
         if sparse and prev is not None and len(prev):
-            a = len(prev) - int(round(self.config.borrow_share * len(prev)))
-            ev = Events.concatenate([Events(prev.x[a:], prev.y[a:], prev.t[a:], prev.p[a:], prev.width, prev.height), ev])
+            ev = Events.concatenate([prev[len(prev) - int(round(self.config.borrow_share * len(prev))):], ev])
         t0, dt = window.t0_us, window.dt_us
         if len(ev) > self._max_events:  # the events nearest the centre time
             i = int(np.searchsorted(ev.t, window.t_ref_us))
             a = min(max(0, i - self._max_events // 2), len(ev) - self._max_events)
-            ev = Events(ev.x[a:a + self._max_events], ev.y[a:a + self._max_events], ev.t[a:a + self._max_events],
-                        ev.p[a:a + self._max_events], ev.width, ev.height)
+            ev = ev[a:a + self._max_events]
         if len(ev):  # a span centred on the window's reference time, where a compensated frame is turned to
             half = max(window.t_ref_us - min(t0, int(ev.t[0])), max(window.t_end_us, int(ev.t[-1]) + 1) - window.t_ref_us)
             t0, dt = window.t_ref_us - half, 2 * half
