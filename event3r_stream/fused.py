@@ -65,6 +65,7 @@ class FusedConfig:
     revisit_angle_deg: float = 10.0  # ... and turned less adds no pointmap: the map has its view (0: always adds)
     revisit_matches: float = 0.3  # ... nor one with this share of its tracks matched to an older keyframe's, over the
     # whole image (GeometricSource.seen_before: a view seen before, wherever its pose was put; 0: off)
+    cull_revisits: int = 32  # revisits the odometry no longer adjusts are culled, this many at a time (0: kept)
     geometric: GeometricConfig = field(default_factory=GeometricConfig)
     weights: WeightsConfig = field(default_factory=WeightsConfig)
     densify: densify.DensifyConfig = field(default_factory=densify.DensifyConfig)
@@ -144,6 +145,8 @@ class FusedReconstruction:
         self._encodings: dict[int, Any] = {}
         self._factors: dict[str, dict[int, float]] = {"geometric": {}, "network": {}}  # id -> noise scale at add
         self._odometry_factor: dict[int, tuple[int, int]] = {}  # keyframe k -> (previous keyframe, factor id)
+        self._revisits: set[int] = set()  # keyframes that added no pointmap: the map had their view
+        self._superseded: set[int] = set()  # revisits whose view a later revisit saw again (to cull)
         self._net_depth: dict[int, np.ndarray] = {}  # the network's depth of the latest keyframes
         self._depth_sigma: dict[int, float] = {}  # keyframe -> the network's log-depth error there
         self._densifier: ThreadPoolExecutor | None = None  # makes the keyframes' pointmaps beside the loop
@@ -171,7 +174,9 @@ class FusedReconstruction:
             self._align(r.aligned)
         if r.merged is not None:
             self._merge(*r.merged)
+        culled: tuple[tuple[int, int, Sim3], ...] = ()
         if r.new_keyframe is not None:
+            culled = self._cull_revisits()
             moved = self._keyframes_from_odometry(r.moved)
             if r.aligned is not None:
                 moved = tuple(sorted(set(moved) | set(self.keyframes) - {r.new_keyframe}))
@@ -193,7 +198,8 @@ class FusedReconstruction:
             S_kc = self.geo.odometry.relative_sim(r.keyframe, r.T_wc)  # in the keyframe's unit, s = 1
             anchor = (r.keyframe, S_kc.T_wc)
             T_wc = (self.graph.pose(r.keyframe) @ S_kc).T_wc
-        return WindowPose(index, t_s, T_wc, max(r.keyframe, 0), float(r.inliers), status, moved, anchor, revised)
+        return WindowPose(index, t_s, T_wc, max(r.keyframe, 0), float(r.inliers), status, moved, anchor, revised,
+                          culled)
 
     def _revise_unanchored(self, kf: int, index: int, t_s: float, T_wc: np.ndarray | None
                            ) -> tuple[tuple[int, int, np.ndarray], ...]:
@@ -280,8 +286,11 @@ class FusedReconstruction:
         else:
             self.graph.add_keyframe(k, Sim3.from_pose(odo.T_wc, odo.unit))
         # a revisit, by its pose or by its view: the graph has the keyframe, the map its view
-        if self._covered(k) is not None or self.geo.seen_before(k, self.config.revisit_matches) is not None:
+        views = self.geo.seen_before(k, self.config.revisit_matches)
+        if views or self._near(k, [*(self.fmap.keyframes if self.fmap is not None else ()), *self._revisits]):
             self.counts["revisits"] += 1
+            self._superseded.update(self._revisits.intersection(views))  # k holds their view now (_cull_revisits)
+            self._revisits.add(k)
             return
         uv, z, sigma = self._landmarks(k)
         vox = self._recent.get(odo.t_s) if self.net is not None else None
@@ -296,25 +305,67 @@ class FusedReconstruction:
         uv, z, parallax = self.geo.landmarks(k, self.grid)
         return uv, z, densify.log_depth_sigma(parallax, float(self.geo.K[0, 0]), self.config.densify)
 
-    def _covered(self, k: int) -> int | None:
-        """An older keyframe of the map (not among the odometry's window before ``k``) that sees
-        what ``k`` sees: within ``revisit_baseline`` of ``k``'s median depth and
-        ``revisit_angle_deg``. Revisits so add no keyframe to the map, whose memory is then bounded
-        by the views of the space explored, not by time."""
+    def _near(self, k: int, keyframes: Iterable[int]) -> list[int]:
+        """The older ``keyframes`` (not among the odometry's window before ``k``) that see what
+        ``k`` sees: within ``revisit_baseline`` of ``k``'s median depth and ``revisit_angle_deg``.
+        Among the map's keyframes and the revisits (whose views the map has), they make ``k`` a
+        revisit that adds no pointmap, so the map's memory is bounded by the views of the space
+        explored, not by time."""
         c = self.config
         depth = self.geo.median_depth(k)
-        if self.fmap is None or c.revisit_baseline <= 0 or not np.isfinite(depth):
-            return None
+        if c.revisit_baseline <= 0 or not np.isfinite(depth):
+            return []
         S_k = self.graph.pose(k)
         reach = c.revisit_baseline * depth * S_k.s
         cos = np.cos(np.radians(c.revisit_angle_deg))
-        for j in self.fmap.keyframes:  # (their poses only: the map keeps far fewer keyframes than the graph)
+        out = []
+        for j in keyframes:
             if j >= k - self.geo.config.odometry.window:
                 continue
             S_j = self.graph.pose(j)
             if np.linalg.norm(S_j.t - S_k.t) < reach and (np.trace(S_j.R.T @ S_k.R) - 1) / 2 > cos:
-                return j
-        return None
+                out.append(j)
+        return out
+
+    def _cull_revisits(self) -> tuple[tuple[int, int, Sim3], ...]:
+        """Revisits (keyframes with no pointmap) whose view a later revisit saw again, once the
+        odometry no longer adjusts them, leave the graph, the odometry and the places,
+        ``cull_revisits`` at a time (ISAM2 is rebuilt for each batch), as ORB-SLAM culls
+        redundant keyframes: the newest of a view's revisits stays to be recognised. Memory then
+        follows the views of the space explored, not the stream's length. Returns ``(culled,
+        the keyframe its windows now hang on, S_nk)``."""
+        if self.config.cull_revisits <= 0 or self.fmap is None:
+            return ()
+        odo = self.geo.odometry
+        old = sorted(k for k in self._superseded if k in self._odometry_factor and odo.cullable(k))
+        if len(old) < self.config.cull_revisits:
+            return ()
+        culled = tuple(self._cull(k) for k in old)
+        self.geo.cull(old)
+        self._superseded.difference_update(old)
+        self._revisits.difference_update(old)
+        return culled
+
+    def _cull(self, k: int) -> tuple[int, int, Sim3]:
+        """Keyframe ``k`` out of the graph: its odometry factors become one from the keyframe
+        before it to the one after it, and its other geometric factors (relocalisations) move
+        onto the one after it, each measured again by the odometry."""
+        p, _ = self._odometry_factor.pop(k)
+        n = next(m for m, (q, _) in self._odometry_factor.items() if q == k)
+        S_nk = self.graph.pose(n).inverse() @ self.graph.pose(k)
+        linked = {frozenset((a, b)) for a, b, *_ in map(self.graph.factor, self.graph.factors_of(n))}
+        for fid in self.graph.factors_of(k):
+            a, b, _, _, robust = self.graph.factor(fid)
+            geometric = self._factors["geometric"].pop(fid, None) is not None
+            self._factors["network"].pop(fid, None)
+            x = a if b == k else b
+            if geometric and x not in (p, n) and frozenset((x, n)) not in linked:
+                self._add_factor("geometric", min(x, n), max(x, n), *self.geo.factor(min(x, n), max(x, n)), robust=robust)
+                linked.add(frozenset((x, n)))
+        self.graph.remove_keyframe(k)
+        self._odometry_factor[n] = (p, self._add_factor("geometric", p, n, *self.geo.factor(p, n), robust=False))
+        del self.keyframes[k]
+        return k, n, S_nk
 
     def _settle(self) -> None:
         """The pending keyframe's pointmap into the map and its Event3R factors into the graph."""

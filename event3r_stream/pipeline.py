@@ -74,6 +74,8 @@ class WindowPose:
     # that the written trajectory follows later optimisation (None: ``T_wc`` as it is)
     anchor: tuple[int, np.ndarray] | None = None
     revised: tuple[tuple[int, int, np.ndarray], ...] = ()  # (earlier window index, keyframe, T_kc)
+    # keyframes culled at this window: (keyframe, the keyframe its windows now hang on, S_nk between them)
+    culled: tuple[tuple[int, int, Sim3], ...] = ()
 
 
 @dataclass

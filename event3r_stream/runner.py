@@ -394,16 +394,28 @@ class Runner:
 
 
 def window_anchors(poses: list[WindowPose]) -> dict[int, tuple[int, np.ndarray]]:
-    """Row -> ``(keyframe, T_kc)`` of a run's window poses in order (their anchors, and the
-    revisions later windows made of earlier ones)."""
+    """Row -> ``(keyframe, T_kc)`` of a run's window poses in order (their anchors, the
+    revisions later windows made of earlier ones, and the windows of a culled keyframe moved
+    onto the keyframe after it)."""
     row_of = {p.index: i for i, p in enumerate(poses)}
-    anchors = {}
+    anchors: dict[int, tuple[int, np.ndarray]] = {}
+    rows_on: dict[int, list[int]] = {}  # keyframe -> the rows anchored on it (some since re-anchored)
+
+    def anchor(row: int, kf: int, T_kc: np.ndarray) -> None:
+        anchors[row] = (kf, T_kc)
+        rows_on.setdefault(kf, []).append(row)
+
     for i, p in enumerate(poses):
         if p.anchor is not None:
-            anchors[i] = p.anchor
+            anchor(i, *p.anchor)
         for index, kf, T_kc in p.revised:
             if index in row_of:
-                anchors[row_of[index]] = (kf, T_kc)
+                anchor(row_of[index], kf, T_kc)
+        for k, n, S_nk in p.culled:
+            for row in rows_on.pop(k, []):
+                if anchors[row][0] == k:
+                    T_kc = anchors[row][1]
+                    anchor(row, n, (S_nk @ Sim3(T_kc[:3, :3], T_kc[:3, 3], 1.0)).T_wc)
     return anchors
 
 

@@ -68,6 +68,20 @@ class LoopDetector:
         self._row[kf] = len(self._ids)
         self._ids.append(kf)
 
+    def remove(self, kf: int) -> None:
+        """Forget keyframe ``kf``'s descriptor (a keyframe culled from the map); the others keep
+        their order, and the storage shrinks once it is mostly empty."""
+        row = self._row.pop(kf, None)
+        if row is None:
+            raise KeyError(f"keyframe {kf} has no descriptor")
+        n = len(self._ids)
+        self._desc[row:n - 1] = self._desc[row + 1:n]
+        del self._ids[row]
+        for later in self._ids[row:]:
+            self._row[later] -= 1
+        if len(self._desc) > 16 and 4 * len(self._ids) < len(self._desc):
+            self._desc = self._desc[: len(self._desc) // 2].copy()
+
     def descriptor(self, kf: int) -> np.ndarray:
         """The stored (L2-normalized) descriptor of keyframe ``kf``."""
         return self._desc[self._row[kf]]

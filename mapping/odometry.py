@@ -64,6 +64,7 @@ stated in its own unit: :meth:`relative_sim`, :meth:`keyframe_landmarks`.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field, replace
 from typing import Callable, Iterable
 
@@ -460,7 +461,13 @@ class Odometry:
         return out[-self.inertial.config.init_max_frames:]
 
     def _map_keyframes(self) -> list[int]:
-        return list(range(self._map_start, max(self.keyframes, default=-1) + 1))  # (ids are consecutive)
+        """The current map's keyframes, ascending (ids grow; culled ones leave gaps)."""
+        out = []
+        for k in reversed(self.keyframes):
+            if k < self._map_start:
+                break
+            out.append(k)
+        return out[::-1]
 
     def _refining(self) -> bool:
         """True for the first ``refine_keyframes`` keyframes after the initialisation: while the
@@ -926,6 +933,28 @@ class Odometry:
         self._current = n
         return n
 
+    def cullable(self, k: int) -> bool:
+        """Whether keyframe ``k`` may be culled: no bundle adjustment holds it any more (it is
+        older than the window and the earlier keyframes the window's adjustment holds fixed),
+        no relocalisation is anchored on it, and no visual-inertial initialisation still waits
+        for the current map's keyframes."""
+        window = self._window(self._current)
+        if k not in self.keyframes or not window or k >= window[0] - 2 * self.config.window or k in self._anchors:
+            return False
+        return not (self.inertial is not None and self.vi is None and k >= self._map_start)
+
+    def cull(self, keyframes: Iterable[int]) -> None:
+        """Forget ``keyframes`` (each :meth:`cullable`; a revisit, say, whose view older keyframes
+        hold), and the earlier maps' landmarks no remaining keyframe saw: the odometry's memory
+        then follows the keyframes kept, not the stream's length."""
+        for k in keyframes:
+            if not self.cullable(k):
+                raise ValueError(f"keyframe {k} cannot be culled (the bundle adjustment or a relocalisation holds it)")
+            del self.keyframes[k]
+        seen = set(itertools.chain.from_iterable(kf.ids.tolist() for kf in self.keyframes.values()))
+        self.retired = {j: X for j, X in self.retired.items() if j in seen}
+        self._prune_angles()
+
     def _snapshot(self, previous: int, n: int) -> "_Snapshot":
         """What :meth:`_restore` puts back after keyframe ``n``'s triangulation and adjustment."""
         kfs = [self.keyframes[j] for j in self._window(n)]
@@ -998,7 +1027,11 @@ class Odometry:
         gone from the map are dropped once they are as many as the map's."""
         self._angles.update(zip(ids.tolist(), angles.tolist()))
         if len(self._angles) > 2 * (len(self.landmarks) + len(self.retired)) + 1000:
-            self._angles = {j: a for j, a in self._angles.items() if j in self.landmarks or j in self.retired}
+            self._prune_angles()
+
+    def _prune_angles(self) -> None:
+        """Only the angles of landmarks the map still has."""
+        self._angles = {j: a for j, a in self._angles.items() if j in self.landmarks or j in self.retired}
 
     def _local_bundle(self, n: int, chain: list[int] | None = None, first_bias_prior: bool = False) -> list[int]:
         """Bundle adjustment over the window's keyframes (or over ``chain``); removes observations

@@ -97,6 +97,13 @@ class Places:
         self._order.append(keyframe)
         self._tracks[keyframe] = (np.asarray(ids, dtype=np.int64)[rows], desc)
 
+    def remove(self, keyframe: int) -> None:
+        """Forget ``keyframe``'s place (a keyframe culled from the map; none is fine)."""
+        if self._tracks.pop(keyframe, None) is None:
+            return
+        self._retrieval.remove(keyframe)
+        del self._order[bisect.bisect_left(self._order, keyframe)]
+
     def match(self, frame: np.ndarray, uv: np.ndarray, usable: Callable[[np.ndarray], np.ndarray] | None = None,
               before: int | None = None) -> list[PlaceMatch]:
         """The keyframes most like ``frame`` (those before keyframe ``before`` only, if given), each

@@ -14,7 +14,10 @@ pointmap into the world; ``T_wc`` and a scale at the boundary). Factors:
   Mahalanobis error after optimization stays above a chi-square gate (a wrong loop cannot be
   satisfied without straining its own residual).
 
-Every added factor gets a stable id (``int``) for ``remove_factor`` and ``factor_chi2``.
+Every added factor gets a stable id (``int``) for ``remove_factor`` and ``factor_chi2``. A node
+can be removed with its factors (``remove_keyframe``: a keyframe culled from the map, its
+neighbours' factors measured again by the caller); ISAM2 is then rebuilt from the remaining
+factors at the next ``update``.
 """
 
 from __future__ import annotations
@@ -84,6 +87,7 @@ class PoseGraph:
         self._pending_nodes: dict[int, Sim3] = {}  # initial guesses not in ISAM2 yet
         self._pending_touched: set[int] = set()
         self._pending_removals: list[int] = []  # ISAM2 indices of replaced factors
+        self._rebuild = False  # a node was removed: ISAM2 is rebuilt from the factors at the next update
         self._next_id = 0
 
     def _new_isam(self) -> gtsam.ISAM2:
@@ -150,6 +154,23 @@ class PoseGraph:
             self._pending_removals.append(f.isam_index)
         return self.add_between(f.a, f.b, measured, sigmas, loop=f.loop)
 
+    def remove_keyframe(self, kf: int) -> None:
+        """Drop node ``kf`` and its factors (a keyframe culled from the map: the caller measures
+        its neighbours' factors again between themselves). ISAM2 cannot forget a variable, so it
+        is rebuilt from the remaining factors at the next ``update``: cull in batches."""
+        if kf not in self._nodes:
+            raise ValueError(f"keyframe {kf} is not in the pose graph")
+        if self._prior is not None and self._prior[0] == kf:
+            raise ValueError(f"keyframe {kf} holds the gauge prior and cannot be removed")
+        for fid in self.factors_of(kf):
+            f = self._factors.pop(fid)
+            if f.isam_index < 0:
+                self._drop_pending(fid)
+        self._nodes.discard(kf)
+        self._pending_nodes.pop(kf, None)
+        self._pending_touched.discard(kf)
+        self._rebuild = True
+
     def add_loop(self, a: int, b: int, measured: Sim3 | RelativePose, sigmas: np.ndarray | None = None) -> int:
         """A loop closure ``S_ab`` under the robust kernel; the next ``update`` iterates more."""
         return self.add_between(a, b, measured, sigmas, loop=True)
@@ -174,14 +195,19 @@ class PoseGraph:
         between them and the rest are the caller's to measure again). ISAM2 is rebuilt from the
         factors (those not in it yet too): a one-off cost."""
         poses = self.poses()  # (before any pending factor: they may hold for the transformed poses only)
-        self._clear_pending()
         kf0, S0 = self._prior
         if nodes is None or kf0 in nodes:
             self._prior = (kf0, G @ S0)
+        self._rebuilt({kf: G @ S if nodes is None or kf in nodes else S for kf, S in poses.items()})
+
+    def _rebuilt(self, poses: dict[int, Sim3]) -> None:
+        """ISAM2 anew from the gauge prior and every factor, linearised at ``poses``."""
+        self._clear_pending()
+        self._rebuild = False
         self._isam = self._new_isam()
         values = gtsam.Values()
         for kf, S in poses.items():
-            values.insert(key(kf), (G @ S if nodes is None or kf in nodes else S).to_gtsam())
+            values.insert(key(kf), S.to_gtsam())
         result = self._isam.update(self._full_graph(), values)
         for fid, idx in zip(self._factors, list(result.getNewFactorsIndices())[1:]):
             self._factors[fid].isam_index = int(idx)
@@ -210,15 +236,17 @@ class PoseGraph:
         are those of the new factors (ISAM2 moves older keyframes only by tiny amounts then; call
         ``poses()`` for all of them).
         """
-        result = self._isam.update(self._pending_graph, self._pending_values, self._pending_removals)
-        for fid, idx in zip(self._pending_ids, result.getNewFactorsIndices()):
-            if fid >= 0:
-                self._factors[fid].isam_index = int(idx)
         n_extra = self.config.loop_iterations if self._pending_loop else 0
         n_extra = n_extra if extra_iterations is None else extra_iterations
-        touched = self._nodes if n_extra else self._pending_touched
-        moved = sorted(touched)
-        self._clear_pending()
+        moved = sorted(self._nodes if n_extra else self._pending_touched)
+        if self._rebuild:
+            self._rebuilt(self.poses())
+        else:
+            result = self._isam.update(self._pending_graph, self._pending_values, self._pending_removals)
+            for fid, idx in zip(self._pending_ids, result.getNewFactorsIndices()):
+                if fid >= 0:
+                    self._factors[fid].isam_index = int(idx)
+            self._clear_pending()
         self._iterate(n_extra)
         return moved
 
@@ -282,6 +310,10 @@ class PoseGraph:
                 if kf not in out:
                     out[kf] = Sim3.from_gtsam(values.atSimilarity3(key(kf)))
         return out
+
+    def factors_of(self, kf: int) -> list[int]:
+        """The ids of the factors on keyframe ``kf``."""
+        return [fid for fid, f in self._factors.items() if kf in (f.a, f.b)]
 
     def factor_ids(self, loops_only: bool = False) -> list[int]:
         return [fid for fid, f in self._factors.items() if f.loop or not loops_only]

@@ -760,17 +760,20 @@ def test_a_textureless_window_is_counted_and_tracking_resumes():
     assert all(s in MOVING for s in after[-5:]), after
 
 
-def looped_room(second_from: int = 8, first_from: int = 0):
+def looped_room(second_from: int = 8, first_from: int = 0, passes: int = 2):
     """The room sweep from its window ``first_from``, then the camera back at window
-    ``second_from`` of it (a jump: the stream goes on in time) for the rest of the sweep.
-    Returns the scene, the windows and the sweep's window each one shows."""
+    ``second_from`` of it (a jump: the stream goes on in time) for the rest of the sweep, again
+    until it has made ``passes`` passes. Returns the scene, the windows and the sweep's window
+    each one shows."""
     scene, windows = fs.room_event_scene()
-    span = len(windows) * scene.dt_us
-    again = [EventWindow(Events(w.events.x, w.events.y, w.events.t + span, w.events.p, w.events.width,
-                                w.events.height), w.t0_us + span, w.dt_us, len(windows) + i)
-             for i, w in enumerate(windows[second_from:])]
-    return (scene, list(windows[first_from:]) + again,
-            list(range(first_from, len(windows))) + list(range(second_from, len(windows))))
+    out, view = list(windows[first_from:]), list(range(first_from, len(windows)))
+    for n in range(1, passes):
+        span = n * len(windows) * scene.dt_us
+        out += [EventWindow(Events(w.events.x, w.events.y, w.events.t + span, w.events.p, w.events.width,
+                                   w.events.height), w.t0_us + span, w.dt_us, n * len(windows) + i)
+                for i, w in enumerate(windows[second_from:])]
+        view += list(range(second_from, len(windows)))
+    return scene, out, view
 
 
 def same_views(results, view, first: int) -> np.ndarray:

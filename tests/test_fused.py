@@ -31,6 +31,7 @@ from event3r_stream.mapping import densify, synthetic
 from event3r_stream.mapping.posegraph import PoseGraph
 from event3r_stream.mapping.sim3 import Sim3, so3_exp, so3_log
 from event3r_stream.pipeline import KEYFRAME, PREDICTED, RESET, TRACKED, Reconstruction
+from event3r_stream.poses import tum_rows
 from event3r_stream.voxel import Voxelizer
 
 REPO = Path(__file__).resolve().parents[1]
@@ -168,6 +169,42 @@ def test_a_revisit_adds_no_keyframe_to_the_map_and_moves_no_pose():
     added = len(every.fmap) - len(recon.fmap)
     assert added > 0.2 * len(every.fmap), (len(recon.fmap), len(every.fmap))
     np.testing.assert_allclose(trajectory(on), trajectory(off), atol=1e-9)
+
+
+def test_revisits_seen_again_are_culled_so_the_graph_stops_growing():
+    """The camera goes over the sweep's second half again and again: from the third pass on,
+    each revisit sees the view of the previous pass's revisit, which is then culled once the
+    odometry no longer adjusts it (``cull_revisits = 1``: one at a time). The graph, the
+    odometry and the places keep as many keyframes after six passes as after four, where
+    without culling they grow with every pass; the map keeps the same keyframes, and the written
+    trajectory (each window on its keyframe, a culled one's windows moved onto the keyframe
+    after it) is the one without culling, within 0.5 % of the path."""
+    import test_frontend
+    from event3r_stream.runner import placed_rows, window_anchors
+
+    def written(poses, recon) -> np.ndarray:
+        rows = tum_rows([p.t_s for p in poses], trajectory(poses))
+        anchors = window_anchors(poses)
+        assert all(kf in recon.graph for kf, _ in anchors.values())
+        return placed_rows(rows, anchors, recon.keyframe_poses())
+
+    kept = {}
+    for passes in (4, 6):
+        scene, windows, view = test_frontend.looped_room(second_from=12, passes=passes)
+        poses, recon = run_loop("geometric", windows, scene.truth[view], cut=len(scene), frontend={"cull_revisits": 1})
+        odo = recon.geo.odometry
+        culled = [c[0] for p in poses for c in p.culled]
+        assert culled and not set(culled) & (set(odo.keyframes) | set(recon.graph.keyframes))
+        assert sorted(recon.keyframes) == sorted(odo.keyframes) == recon.graph.keyframes
+        assert len(recon.geo.places) == len(odo.keyframes)
+        with pytest.raises(ValueError, match="cannot be culled"):  # the bundle adjustment's
+            odo.cull([max(odo.keyframes)])
+        kept[passes] = len(recon.keyframes)
+    off, every = run_loop("geometric", windows, scene.truth[view], cut=len(scene), frontend={"cull_revisits": 0})
+    assert kept[6] <= kept[4] < len(every.keyframes) - 10, (kept, len(every.keyframes))
+    assert set(recon.fmap.keyframes) == set(every.fmap.keyframes)
+    path = float(np.sum(np.linalg.norm(np.diff(trajectory(off)[:, :3, 3], axis=0), axis=1)))
+    assert np.abs(written(poses, recon)[:, 1:4] - written(off, every)[:, 1:4]).max() < 5e-3 * path
 
 
 def test_a_view_seen_before_adds_no_pointmap_though_no_pose_says_so():

@@ -85,3 +85,25 @@ def test_descriptor_errors() -> None:
         det.add(1, np.ones(3))
     with pytest.raises(ValueError, match="non-zero"):
         det.add(2, np.zeros(4))
+
+
+def test_a_removed_keyframe_is_no_candidate_and_the_rest_keep_their_order() -> None:
+    """A culled keyframe's descriptor is forgotten: retrieval never returns it, the others keep
+    their descriptors and their order (the newest stay excluded)."""
+    rng = np.random.default_rng(4)
+    det = filled(rng)
+    query = descriptor(ANGLES[3], rng)
+    best = det.candidates(query)[0][0]
+    kept = {k: det.descriptor(k).copy() for k in range(N - 1) if k != best}
+    det.remove(best)
+    assert best not in [k for k, _ in det.candidates(query)] and len(det) == N - 2
+    for k, d in kept.items():
+        np.testing.assert_array_equal(det.descriptor(k), d)
+    recent = descriptor(ANGLES[N - 2], rng)
+    assert all(k < N - 1 - 10 for k, _ in det.candidates(recent))
+    for k in list(kept)[:-4]:
+        det.remove(k)
+    assert len(det) == 4
+    np.testing.assert_array_equal(det.descriptor(list(kept)[-1]), kept[list(kept)[-1]])
+    with pytest.raises(KeyError):
+        det.remove(best)

@@ -7,7 +7,7 @@ from evo.core.trajectory import PoseTrajectory3D
 
 from event3r_stream.mapping import synthetic as syn
 from event3r_stream.mapping.posegraph import PoseGraph
-from event3r_stream.mapping.sim3 import Sim3, so3_exp
+from event3r_stream.mapping.sim3 import Sim3, so3_exp, so3_log
 
 N = 60
 SIGMAS = np.full(7, 0.01)
@@ -201,3 +201,36 @@ def test_transform_maps_every_pose_and_keeps_the_factors(loop) -> None:
     g.update()
     np.testing.assert_allclose(g.pose(n).matrix(), (after[n - 1] @ odo[n - 1]).matrix(), atol=1e-3)
     np.testing.assert_allclose(g.pose(0).matrix(), (G @ before[0]).matrix(), atol=1e-6)  # the prior moved too
+
+
+def test_a_removed_keyframe_leaves_the_others_where_its_factors_put_them(loop) -> None:
+    """Keyframes culled from a chain, their factors replaced by the composed ones between their
+    neighbours (exact odometry: the same information), leave every other pose where it was; the
+    removed nodes and their factors are gone, ISAM2 is rebuilt once for the batch, and the graph
+    goes on growing and optimising after it. The gauge prior's keyframe cannot be removed."""
+    T, _ = loop
+    exact = [true_relative(T, k, k + 1) for k in range(N - 1)]
+    g = odometry_graph(T, exact)
+    before = g.poses()
+    for k in (10, 11, 30):
+        prev, nxt = max(j for j in g.keyframes if j < k), k + 1
+        (f_in,) = [f for f in g.factors_of(k) if g.factor(f)[1] == k]
+        (f_out,) = [f for f in g.factors_of(k) if g.factor(f)[0] == k]
+        composed = g.factor(f_in)[2] @ g.factor(f_out)[2]
+        g.remove_keyframe(k)
+        g.add_between(prev, nxt, composed, SIGMAS * np.sqrt(2))
+        assert k not in g and not g.factors_of(k)
+    g.update()
+    after = g.poses()
+    assert set(after) == set(before) - {10, 11, 30}
+    for k, S in after.items():
+        assert np.linalg.norm(S.t - before[k].t) < 1e-6 and np.linalg.norm(so3_log(S.R.T @ before[k].R)) < 1e-6, k
+    assert len(g.factor_ids()) == N - 1 - 3
+    g.add_keyframe(N, after[N - 1] @ exact[0])
+    g.add_between(N - 1, N, exact[0], SIGMAS)
+    assert g.update() == [N - 1, N]
+    np.testing.assert_allclose(g.pose(N).t, (after[N - 1] @ exact[0]).t, atol=1e-6)
+    with pytest.raises(ValueError, match="gauge prior"):
+        g.remove_keyframe(0)
+    with pytest.raises(ValueError, match="not in the pose graph"):
+        g.remove_keyframe(10)

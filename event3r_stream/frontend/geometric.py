@@ -182,25 +182,30 @@ class GeometricSource:
                 self.places.add(k, self._frames[kf.t_s], kf.ids, kf.uv)
             self._placed = k
 
-    def seen_before(self, k: int, share: float, spread: float = 0.7) -> int | None:
-        """An older keyframe (not among the odometry's window before ``k``) whose place shows
-        keyframe ``k``'s whole view: at least ``share`` of ``k``'s described tracks matched to its
-        tracks, spread over the image (their 10-90 % extent, in each direction, at least ``spread``
-        of all the described tracks': a view that overlaps half of an old one is not seen before).
-        Appearance alone, where the poses cannot tell: a relocalisation that put the camera a
-        little off, or a map that started after a loss and was never merged, sees an old view
-        from a pose of its own."""
+    def seen_before(self, k: int, share: float, spread: float = 0.7) -> list[int]:
+        """The older keyframes (not among the odometry's window before ``k``) whose places show
+        keyframe ``k``'s whole view, most matches first: at least ``share`` of ``k``'s described
+        tracks matched to theirs, spread over the image (their 10-90 % extent, in each direction,
+        at least ``spread`` of all the described tracks': a view that overlaps half of an old one
+        is not seen before). Appearance alone, where the poses cannot tell: a relocalisation that
+        put the camera a little off, or a map that started after a loss and was never merged,
+        sees an old view from a pose of its own."""
         if self.places is None or share <= 0:
-            return None
+            return []
         ids = self.places.described(k)  # none without a place (a blank frame, or every track at the border)
         matches = self.places.match_place(k, before=k - self.config.odometry.window)
-        best = max(matches, key=lambda m: len(m.rows), default=None)
-        if best is None or len(best.rows) < max(share * len(ids), 2):
-            return None
         kf = self.odometry.keyframes[k]
         row = {int(j): i for i, j in enumerate(kf.ids)}
         uv = kf.uv[[row[int(j)] for j in ids]]
-        return best.keyframe if np.all(_extent(uv[best.rows]) >= spread * _extent(uv)) else None
+        return [m.keyframe for m in sorted(matches, key=lambda m: -len(m.rows))
+                if len(m.rows) >= max(share * len(ids), 2) and np.all(_extent(uv[m.rows]) >= spread * _extent(uv))]
+
+    def cull(self, keyframes: list[int]) -> None:
+        """Forget ``keyframes`` (each ``odometry.cullable``) and their places."""
+        self.odometry.cull(keyframes)
+        if self.places is not None:
+            for k in keyframes:
+                self.places.remove(k)
 
     def add_imu(self, samples: ImuSamples) -> None:
         """IMU samples up to the end of the next window to observe (ignored without an IMU)."""
