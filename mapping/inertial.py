@@ -39,6 +39,7 @@ class InertialConfig:
     init_min_span_s: float = 0.8  # ... spanning at least this long
     init_frame_gap_s: float = 0.25  # ... at least this far apart (tracked windows' PnP poses are noisier than keyframes)
     init_max_frames: int = 40  # the initialisation looks at the last this many
+    init_solve_gap_s: float = 0.2  # the scale and gravity are solved on frames at least this far apart (0: all)
     init_position_sigma: float = 0.01  # noise of the initialisation's position equations (m)
     init_velocity_sigma: float = 0.01  # ... of its velocity equations (m/s)
     refine_keyframes: int = 10  # after it, the whole map is adjusted at each of this many keyframes
@@ -312,11 +313,16 @@ def initialise(inertial: Inertial, ids: list[int], times: list[float], T_wc: lis
     c = inertial.config
     if len(ids) < 3 or not all(inertial.covers(t0, t1) for t0, t1 in zip(times[:-1], times[1:])):
         return None
+    all_times, all_R = list(times), [np.asarray(T)[:3, :3] for T in T_wc]
+    keep = _spaced(times, c.init_solve_gap_s)
+    if len(keep) < 3:
+        return None
+    times, T_wc = [times[i] for i in keep], [T_wc[i] for i in keep]
     R_wc = [np.asarray(T)[:3, :3] for T in T_wc]
     centres = [np.asarray(T)[:3, 3] for T in T_wc]
     bg = gyro_bias(inertial, times, R_wc)
     pims = [inertial.preintegrate(t0, t1, np.concatenate([np.zeros(3), bg])) for t0, t1 in zip(times[:-1], times[1:])]
-    n = len(ids)
+    n = len(times)
     x, _ = _solve(pims, centres, R_wc, None, None, sigmas=(c.init_position_sigma, c.init_velocity_sigma))
     g, s = x[3 * n:3 * n + 3], x[3 * n + 3]
     gravity_error = abs(float(np.linalg.norm(g)) / GRAVITY - 1.0)
@@ -341,8 +347,27 @@ def initialise(inertial: Inertial, ids: list[int], times: list[float], T_wc: lis
     if not (s > 0 and np.isfinite(s)) or np.linalg.norm(ba) > c.max_acc_bias or s_sigma > c.max_scale_error * s:
         return None  # too little excitation yet: the scale is not determined
     R = gravity_alignment(g)
-    velocities = {k: R @ x[3 * i:3 * i + 3] for i, k in enumerate(ids)}
-    return Initialisation(R, float(s), velocities, np.concatenate([ba, bg]), gravity_error)
+    bias = np.concatenate([ba, bg])
+    velocities = {}
+    for i, k in enumerate(ids):  # each frame's from the solved frame at or before it, carried by the IMU
+        j = max(m for m, f in enumerate(keep) if f <= i)
+        v = x[3 * j:3 * j + 3]
+        if keep[j] != i:
+            pim = inertial.preintegrate(times[j], all_times[i], bias)
+            v = v + g * pim.deltaTij() + all_R[keep[j]] @ pim.deltaVij()
+        velocities[k] = R @ v
+    return Initialisation(R, float(s), velocities, bias, gravity_error)
+
+
+def _spaced(times: list[float], gap: float) -> list[int]:
+    """Indices of ``times`` at least ``gap`` apart, from the first: the frames the initialisation
+    solves on. Positions with errors enter the scale's equations as regressors, so frames close
+    together (small displacements) bias the scale towards zero (regression dilution)."""
+    keep = [0]
+    for i in range(1, len(times)):
+        if times[i] - times[keep[-1]] >= gap - 1e-9:
+            keep.append(i)
+    return keep
 
 
 def _acc_jacobian(pim: gtsam.PreintegratedCombinedMeasurements, bias: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

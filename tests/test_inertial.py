@@ -82,6 +82,29 @@ def test_initialisation_recovers_scale_gravity_velocity_and_gyro_bias():
     np.testing.assert_allclose(np.linalg.norm(v), np.linalg.norm(motion.velocity(times[3])), rtol=0.05)
 
 
+def test_frames_close_together_dilute_the_scale_and_spaced_ones_do_not():
+    """Keyframes 50 ms apart whose positions carry 5 mm of noise (a monocular map's): solved on
+    all of them, the scale comes out a third low (the noisy displacements are the scale's
+    regressors: regression dilution), solved on frames 0.2 s apart (``init_solve_gap_s``, the
+    default) within 5 %, and every keyframe, those between the solved ones too, gets its
+    velocity (carried by the IMU from the solved frame before it) within 0.05 m/s."""
+    times = list(np.arange(0.5, 3.5, 0.05))
+    R_vw = gtsam.Rot3.RzRyRx(0.3, -0.4, 1.1).matrix()
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        poses = _visual_world(times, 0.4, R_vw)
+        for T in poses:
+            T[:3, 3] += rng.normal(scale=0.005 * 0.4, size=3)
+        dense, spaced = (initialise(_inertial(motion.imu(4.0, bias=BIAS), init_solve_gap_s=gap, max_scale_error=10.0),
+                                    list(range(len(times))), times, poses) for gap in (0.0, 0.2))
+        assert dense.scale * 0.4 < 0.75, dense.scale * 0.4
+        assert spaced.scale * 0.4 == pytest.approx(1.0, rel=0.05)
+        assert len(spaced.velocities) == len(times)
+        for i in (10, 31, 57):
+            back = spaced.R.T @ spaced.velocities[i]  # in the visual world's orientation
+            np.testing.assert_allclose(back, R_vw @ motion.velocity(times[i]), atol=0.05)
+
+
 def test_initialisation_refuses_a_wrong_map():
     inertial = _inertial(motion.imu(4.0))
     times = list(np.arange(0.5, 3.5, 0.3))
