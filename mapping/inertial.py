@@ -35,6 +35,8 @@ class InertialConfig:
     enabled: bool = True  # use the recording's IMU when it has one
     noise: ImuNoise = field(default_factory=ImuNoise)
     noise_inflation: float = 2.0  # sigmas used = the noise model's times this (unmodelled errors)
+    visual_pixel_sigma: float = 12.0  # a track observation's pixel sigma in the adjustments with the IMU: a
+    # track's errors are correlated along it (drift), so hundreds counted as independent 1 px ones outweigh the IMU
     init_frames: int = 5  # poses of one map (keyframes, and tracked windows if init_frame_gap_s allows) before it is tried
     init_min_span_s: float = 0.8  # ... spanning at least this long
     init_frame_gap_s: float = 0.25  # ... at least this far apart (tracked windows' PnP poses are noisier than keyframes)

@@ -1082,7 +1082,8 @@ class Odometry:
         poses = {k: self.keyframes[k].T_wc for k in used}
         points = {int(j): lm[int(j)] for j in points_ids}
         rotations = [] if terms is not None else self._gyro_rotations(used)  # (IMU factors hold the rotation)
-        poses, points = bundle_adjust(poses, points, obs, self.K, fixed, c.bundle, scale_anchor=anchor,
+        bundle = c.bundle if terms is None else replace(c.bundle, pixel_sigma=self.inertial.config.visual_pixel_sigma)
+        poses, points = bundle_adjust(poses, points, obs, self.K, fixed, bundle, scale_anchor=anchor,
                                       inertial=terms, rotations=rotations)
         if terms is not None:
             for k in terms.ids:

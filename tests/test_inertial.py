@@ -130,20 +130,27 @@ def test_a_gap_in_the_samples_is_not_covered():
 
 
 def _odometry_run(samples: ImuSamples | None, duration: float = 7.0, blank: tuple[float, float] = (0.0, 0.0),
-                  config: InertialConfig = InertialConfig()):
+                  config: InertialConfig = InertialConfig(), drift_px: float = 0.0):
     """The odometry over tracks of the wall seen from the circle (20 windows a second), fed the
-    IMU window by window; windows inside ``blank`` have no tracks. Returns it, times, estimate, truth."""
+    IMU window by window; windows inside ``blank`` have no tracks; each track's pixel walks
+    ``drift_px`` per window at random (KLT's drift: errors correlated along a track). Returns
+    it, times, estimate, truth."""
     rng = np.random.default_rng(1)
     X = motion.wall()
     odo = Odometry(K, inertial=None if samples is None else Inertial(config=config))
     times = np.arange(0.05, duration, 0.05)
     est, truth, fed = [], [], 0
+    walked: dict[int, np.ndarray] = {}
     for t in times:
         if samples is not None:
             odo.add_imu(samples.window(fed, int(t * 1e6) + 25_000))
             fed = int(t * 1e6) + 25_000
         T = motion.pose(t)
         ids, uv = fs.tracks(T, X, K, 320, 240, rng, 0.3)
+        if drift_px:
+            for i, j in enumerate(ids.tolist()):
+                walked[j] = walked.get(j, np.zeros(2)) + rng.normal(scale=drift_px, size=2)
+                uv[i] += walked[j]
         if blank[0] <= t < blank[1]:
             ids, uv = ids[:0], uv[:0]
         est.append(odo.step(t, ids, uv).T_wc)
@@ -171,6 +178,26 @@ def test_visual_inertial_odometry_is_metric_and_gravity_aligned():
     np.testing.assert_allclose(bias[:3], BIAS[:3], atol=0.05)
     summary = odo.summary()["inertial"]
     assert summary["initialised"] and len(summary["bias_acc"]) == 3
+
+
+def test_tracks_that_drift_count_for_less_against_the_imu():
+    """Tracks whose pixels drift (0.3 px a window at random, each along its own track): with each
+    observation counted at 1 px in the adjustments with the IMU, the many correlated track errors
+    outweigh the IMU, and the scale and the accelerometer bias bend to them; at the default 12 px
+    (``visual_pixel_sigma``) the scale is nearer 1, the bias nearer the simulated one and the
+    trajectory no worse."""
+    samples = motion.imu(7.2, bias=BIAS, noise=ImuNoise())
+    out = {}
+    for sigma in (1.0, InertialConfig().visual_pixel_sigma):
+        odo, times, est, truth = _odometry_run(samples, config=InertialConfig(visual_pixel_sigma=sigma), drift_px=0.3)
+        assert odo.vi is not None and odo.counts["lost"] == 0
+        t, e, g = _after_initialisation(odo, times, est, truth)
+        m = fs.ate(g, e, t)
+        bias = odo.keyframes[max(odo.keyframes)].bias
+        out[sigma] = (abs(m["scale"] - 1), float(np.linalg.norm(bias[:3] - BIAS[:3])), m["ate_rmse"] / m["path_length"])
+    (s1, b1, a1), (s12, b12, a12) = out[1.0], out[InertialConfig().visual_pixel_sigma]
+    assert InertialConfig().visual_pixel_sigma > 1.0
+    assert s12 < 0.5 * s1 and b12 < 0.7 * b1 and a12 <= a1, out
 
 
 def test_the_initialisation_waits_for_a_second_try_to_confirm_its_scale(monkeypatch):
