@@ -21,6 +21,7 @@ from .events import Events
 from .frontend.geometric import GeometricSource
 from .frontend.network import NetworkSource
 from .fused import FusedConfig, FusedReconstruction
+from . import interrupts
 from .imu import ImuCalibration
 from .mapping.fusion import FusionConfig, FusionMap
 from .mapping.geometry import depth_to_pointmap
@@ -91,7 +92,14 @@ def warm_up(cfg: dict[str, Any], predictor, windows: int = 3) -> dict[str, int]:
     forward passes, the first pose-graph update; about half a second here) on a few synthetic
     windows of a throwaway reconstruction, so that a live stream's first windows do not queue up
     behind them and get dropped (``live``), nor count in a run's realtime factor (``run``,
-    ``demo``). Returns that reconstruction's counts."""
+    ``demo``). Returns that reconstruction's counts. A signal that comes meanwhile acts at its
+    end (:func:`interrupts.deferred`): cut half-way, the loading of a compiled kernel leaves
+    llvmlite objects whose teardown prints tracebacks at exit."""
+    with interrupts.deferred():
+        return _warm_up(cfg, predictor, windows)
+
+
+def _warm_up(cfg: dict[str, Any], predictor, windows: int) -> dict[str, int]:
     mc = predictor.config
     vox, recon = build_reconstruction(cfg, Camera.default_for(mc.width, mc.height), predictor)
     rng = np.random.default_rng(0)

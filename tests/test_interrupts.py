@@ -89,6 +89,28 @@ def test_second_signal_exits_at_once_after_a_deferred_block(tmp_path, sig):
     assert err == "child: interrupted again, exiting at once\n"
 
 
+def test_a_signal_during_the_warm_up_acts_when_it_ends(monkeypatch):
+    """The warm-up loads compiled kernels: a signal that comes in the middle does not cut it (a
+    half-made llvmlite object prints a traceback at exit), it raises KeyboardInterrupt once the
+    warm-up has run to its end."""
+    from event3r_stream import assembly, interrupts
+
+    done = []
+
+    def slow_warm_up(cfg, predictor, windows):
+        time.sleep(0.5)  # the signal comes here
+        done.append(windows)
+        return {}
+
+    monkeypatch.setattr(assembly, "_warm_up", slow_warm_up)
+    timer = threading.Timer(0.1, lambda: signal.raise_signal(signal.SIGINT))
+    with pytest.raises(KeyboardInterrupt), interrupts.handled():
+        timer.start()
+        assembly.warm_up({}, None)
+    timer.join()
+    assert done == [3] and interrupts.signal_name() == "SIGINT"
+
+
 def test_a_signal_after_the_command_returned_exits_at_once(tmp_path):
     """Run as the program, a command that has returned (the interpreter tearing down, here an
     atexit hook) exits at once on a signal: no KeyboardInterrupt traceback from the shutdown."""
