@@ -327,3 +327,28 @@ def test_viewer_recording_is_written_when_asked(sequence, checkpoint, tmp_path):
                  "--end", "0.3", "--viewer", str(rrd)]) == 0
     data = rrd.read_bytes()
     assert data[:4] == b"RRF2" and len(data) > 10_000  # rerun's file magic, poses and a map logged
+
+
+def test_the_windows_of_a_culled_keyframe_are_written_where_they_were_on_the_next_one():
+    """A window anchored on keyframe 1 (graph poses with scales of their own) is moved onto
+    keyframe 2 when 1 is culled (``WindowPose.culled``): its written pose is the same as before
+    the cull, and it follows keyframe 2 when the optimisation moves that one."""
+    from event3r_stream.mapping.sim3 import Sim3, so3_exp
+    from event3r_stream.pipeline import TRACKED, WindowPose
+    from event3r_stream.poses import matrices, tum_rows
+    from event3r_stream.runner import placed_rows, window_anchors
+
+    rng = np.random.default_rng(3)
+    poses = {k: Sim3(so3_exp(rng.normal(size=3) * 0.3), rng.normal(size=3), s) for k, s in ((1, 0.8), (2, 1.3))}
+    T_kc = Sim3(so3_exp(rng.normal(size=3) * 0.1), rng.normal(size=3) * 0.2, 1.0).T_wc
+    anchored = WindowPose(0, 0.05, np.eye(4), 1, 1.0, TRACKED, anchor=(1, T_kc))
+    rows = tum_rows([0.05, 0.10], np.stack([np.eye(4), np.eye(4)]))
+    before = placed_rows(rows[:1], window_anchors([anchored]), poses)
+    cull = WindowPose(1, 0.10, np.eye(4), 2, 1.0, TRACKED, culled=((1, 2, poses[2].inverse() @ poses[1]),))
+    anchors = window_anchors([anchored, cull])
+    assert anchors[0][0] == 2
+    after = placed_rows(rows, anchors, {2: poses[2]})
+    np.testing.assert_allclose(after[0], before[0], atol=1e-9)
+    moved = Sim3(so3_exp([0.0, 0.0, 0.2]), np.array([0.5, 0.0, 0.0]), 1.0) @ poses[2]
+    np.testing.assert_allclose(placed_rows(rows, anchors, {2: moved})[0, 1:4],
+                               (moved @ poses[2].inverse() @ Sim3.from_pose(matrices(before[:1])[0])).t, atol=1e-9)
