@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from . import interrupts
 from .camera import Camera
 from .config import check_table, load_config, subtable
 from .errors import InputError
@@ -21,7 +22,6 @@ from .events import Events
 from .frontend.geometric import GeometricSource
 from .frontend.network import NetworkSource
 from .fused import FusedConfig, FusedReconstruction
-from . import interrupts
 from .imu import ImuCalibration
 from .mapping.fusion import FusionConfig, FusionMap
 from .mapping.geometry import depth_to_pointmap

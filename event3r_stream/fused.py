@@ -287,7 +287,7 @@ class FusedReconstruction:
             self.graph.add_keyframe(k, Sim3.from_pose(odo.T_wc, odo.unit))
         # a revisit, by its pose or by its view: the graph has the keyframe, the map its view
         views = self.geo.seen_before(k, self.config.revisit_matches)
-        if views or self._near(k, [*(self.fmap.keyframes if self.fmap is not None else ()), *self._revisits]):
+        if views or self._covered(k, [*(self.fmap.keyframes if self.fmap is not None else ()), *self._revisits]):
             self.counts["revisits"] += 1
             self._superseded.update(self._revisits.intersection(views))  # k holds their view now (_cull_revisits)
             self._revisits.add(k)
@@ -305,27 +305,26 @@ class FusedReconstruction:
         uv, z, parallax = self.geo.landmarks(k, self.grid)
         return uv, z, densify.log_depth_sigma(parallax, float(self.geo.K[0, 0]), self.config.densify)
 
-    def _near(self, k: int, keyframes: Iterable[int]) -> list[int]:
-        """The older ``keyframes`` (not among the odometry's window before ``k``) that see what
-        ``k`` sees: within ``revisit_baseline`` of ``k``'s median depth and ``revisit_angle_deg``.
-        Among the map's keyframes and the revisits (whose views the map has), they make ``k`` a
-        revisit that adds no pointmap, so the map's memory is bounded by the views of the space
-        explored, not by time."""
+    def _covered(self, k: int, keyframes: Iterable[int]) -> bool:
+        """Whether one of the older ``keyframes`` (not among the odometry's window before ``k``)
+        sees what ``k`` sees: within ``revisit_baseline`` of ``k``'s median depth and
+        ``revisit_angle_deg``. Among the map's keyframes and the revisits (whose views the map
+        has), one makes ``k`` a revisit that adds no pointmap, so the map's memory is bounded by
+        the views of the space explored, not by time."""
         c = self.config
         depth = self.geo.median_depth(k)
         if c.revisit_baseline <= 0 or not np.isfinite(depth):
-            return []
+            return False
         S_k = self.graph.pose(k)
         reach = c.revisit_baseline * depth * S_k.s
         cos = np.cos(np.radians(c.revisit_angle_deg))
-        out = []
         for j in keyframes:
             if j >= k - self.geo.config.odometry.window:
                 continue
             S_j = self.graph.pose(j)
             if np.linalg.norm(S_j.t - S_k.t) < reach and (np.trace(S_j.R.T @ S_k.R) - 1) / 2 > cos:
-                out.append(j)
-        return out
+                return True
+        return False
 
     def _cull_revisits(self) -> tuple[tuple[int, int, Sim3], ...]:
         """Revisits (keyframes with no pointmap) whose view a later revisit saw again, once the

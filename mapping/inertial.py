@@ -16,6 +16,7 @@ initialisation, and the IMU terms of the keyframe bundle adjustment.
 
 from __future__ import annotations
 
+import bisect
 import logging
 from dataclasses import dataclass, field
 
@@ -315,7 +316,7 @@ def initialise(inertial: Inertial, ids: list[int], times: list[float], T_wc: lis
     c = inertial.config
     if len(ids) < 3 or not all(inertial.covers(t0, t1) for t0, t1 in zip(times[:-1], times[1:])):
         return None
-    all_times, all_R = list(times), [np.asarray(T)[:3, :3] for T in T_wc]
+    all_times = list(times)
     keep = _spaced(times, c.init_solve_gap_s)
     if len(keep) < 3:
         return None
@@ -352,11 +353,11 @@ def initialise(inertial: Inertial, ids: list[int], times: list[float], T_wc: lis
     bias = np.concatenate([ba, bg])
     velocities = {}
     for i, k in enumerate(ids):  # each frame's from the solved frame at or before it, carried by the IMU
-        j = max(m for m, f in enumerate(keep) if f <= i)
+        j = bisect.bisect_right(keep, i) - 1
         v = x[3 * j:3 * j + 3]
         if keep[j] != i:
             pim = inertial.preintegrate(times[j], all_times[i], bias)
-            v = v + g * pim.deltaTij() + all_R[keep[j]] @ pim.deltaVij()
+            v = v + g * pim.deltaTij() + R_wc[j] @ pim.deltaVij()
         velocities[k] = R @ v
     return Initialisation(R, float(s), velocities, bias, gravity_error)
 
