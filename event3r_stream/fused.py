@@ -148,6 +148,7 @@ class FusedReconstruction:
         self._revisits: set[int] = set()  # keyframes that added no pointmap: the map had their view
         self._superseded: set[int] = set()  # revisits whose view a later revisit saw again (to cull)
         self._net_depth: dict[int, np.ndarray] = {}  # the network's depth of the latest keyframes
+        self._stale: set[int] = set()  # map keyframes whose landmarks moved since their pointmap was made
         self._depth_sigma: dict[int, float] = {}  # keyframe -> the network's log-depth error there
         self._densifier: ThreadPoolExecutor | None = None  # makes the keyframes' pointmaps beside the loop
         self._pending: tuple[int, Future] | None = None  # the keyframe being densified
@@ -260,9 +261,8 @@ class FusedReconstruction:
         moved = set(self.graph.update())
         self._learn_weights()
         refined = {k for k in odo_moved if k in self.keyframes} - set(new)
-        for k in sorted(refined):
-            self._restore(k)
-        moved = (moved | refined) - set(new)
+        self._stale.update(k for k in refined if self.fmap is not None and k in self.fmap)
+        moved = (moved | refined | self._restore_settled()) - set(new)
         self._place(moved)
         self.current = new[-1]
         return tuple(sorted(moved))
@@ -381,8 +381,7 @@ class FusedReconstruction:
             self._depth_sigma[k] = d.network_sigma
         if d.net_depth is not None:  # kept while the bundle adjustment may still refine the landmarks
             self._net_depth[k] = d.net_depth
-            for old in sorted(self._net_depth)[: -self.geo.config.odometry.window - 1]:
-                del self._net_depth[old]
+            self._prune_net_depth()
         if self.fmap is None:
             depth = np.nanmedian(d.pts[..., 2]) if np.isfinite(d.pts[..., 2]).any() else 1.0
             voxel = self.config.voxel_fraction * (float(depth) if np.isfinite(depth) and depth > 0 else 1.0)
@@ -398,8 +397,8 @@ class FusedReconstruction:
         self._settle()
         moved = tuple(k for k in self.geo.odometry.refine() if k in self.keyframes)
         self._refresh_odometry_factors(moved)
-        for k in moved:
-            self._restore(k)
+        self._stale.update(k for k in moved if self.fmap is not None and k in self.fmap)
+        self._restore_settled(everything=True)
         self._place(set(self.graph.update()) | set(moved))
         if self._densifier is not None:
             self._densifier.shutdown()
@@ -463,6 +462,26 @@ class FusedReconstruction:
                 except ValueError:
                     continue
         return _Densified(pts, conf, enc, net_depth, tuple(relative), corrected.network_sigma)
+
+    def _restore_settled(self, everything: bool = False) -> set[int]:
+        """The stale keyframes that the odometry's bundle adjustment no longer holds in its window
+        (all of them with ``everything``: the stream's end) densified again from their landmarks,
+        once: a keyframe is adjusted with each of the window's next keyframes, and densifying and
+        re-fusing it after each adjustment cost more than the rest of the loop. Until then the
+        map holds its first pointmap, at the pose the graph gives it. Returns the keyframes."""
+        recent = set(sorted(self.keyframes)[-self.geo.config.odometry.window - 1:])
+        done = {k for k in self._stale if everything or k not in recent}
+        for k in sorted(done):
+            self._restore(k)
+        self._stale -= done
+        self._prune_net_depth()
+        return done
+
+    def _prune_net_depth(self) -> None:
+        """The network's depth kept for the window's keyframes and the stale ones only."""
+        for old in sorted(self._net_depth)[: -self.geo.config.odometry.window - 1]:
+            if old not in self._stale:
+                del self._net_depth[old]
 
     def _restore(self, k: int) -> None:
         """Keyframe ``k``'s stored pointmap again from its landmarks as the bundle adjustment left

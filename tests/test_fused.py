@@ -150,6 +150,36 @@ def test_geometric_mode_builds_the_graph_from_the_odometry():
     assert summary["odometry"]["counts"] == odo.counts
 
 
+def test_a_refined_keyframe_is_densified_again_once_when_the_window_leaves_it(monkeypatch):
+    """The bundle adjustment moves each keyframe's landmarks with every keyframe of its window;
+    the keyframe's pointmap is made again from them once, when the window has left it, not after
+    each adjustment; at the stream's end, the keyframes still in the window and those the final
+    bundle adjustment moved, once each. The stored depth is the landmarks' (the room's true depth
+    within 5%)."""
+    calls, finish_at = [], []
+    restore, finish = FusedReconstruction._restore, FusedReconstruction.finish
+
+    def spy(self, k):
+        calls.append((k, sorted(self.keyframes)[-self.geo.config.odometry.window - 1:]))
+        return restore(self, k)
+
+    def finishing(self):
+        finish_at.append(len(calls))
+        return finish(self)
+
+    monkeypatch.setattr(FusedReconstruction, "_restore", spy)
+    monkeypatch.setattr(FusedReconstruction, "finish", finishing)
+    scene, windows = fs.room_event_scene()
+    poses, recon = run_loop("geometric", windows, scene.truth, frontend={"odometry": {"window": 3}})
+    during, at_end = calls[:finish_at[0]], [k for k, _ in calls[finish_at[0]:]]
+    assert len(during) > 2 and at_end, calls
+    assert all(k not in recent for k, recent in during), during
+    assert len({k for k, _ in during}) == len(during) and len(set(at_end)) == len(at_end)
+    assert all(k in recon.fmap for k, _ in calls) and not recon._stale
+    m = from_first_keyframe(poses, scene.truth)
+    assert_keyframe_depth(recon.keyframe_states(), scene, m["scale"], coverage=0.5, error=0.05)
+
+
 def test_a_revisit_adds_no_keyframe_to_the_map_and_moves_no_pose():
     """The camera jumps back to the sweep's middle and goes over it again (relocalised into the
     same map): the second pass's keyframes are nodes of the graph, but those that see what an
