@@ -261,8 +261,7 @@ class FusedReconstruction:
         moved = set(self.graph.update())
         self._learn_weights()
         refined = {k for k in odo_moved if k in self.keyframes} - set(new)
-        self._stale.update(k for k in refined if self.fmap is not None and k in self.fmap)
-        moved = (moved | refined | self._restore_settled()) - set(new)
+        moved = (moved | refined | self._restore_settled(refined)) - set(new)
         self._place(moved)
         self.current = new[-1]
         return tuple(sorted(moved))
@@ -397,8 +396,7 @@ class FusedReconstruction:
         self._settle()
         moved = tuple(k for k in self.geo.odometry.refine() if k in self.keyframes)
         self._refresh_odometry_factors(moved)
-        self._stale.update(k for k in moved if self.fmap is not None and k in self.fmap)
-        self._restore_settled(everything=True)
+        self._restore_settled(moved, everything=True)
         self._place(set(self.graph.update()) | set(moved))
         if self._densifier is not None:
             self._densifier.shutdown()
@@ -463,13 +461,17 @@ class FusedReconstruction:
                     continue
         return _Densified(pts, conf, enc, net_depth, tuple(relative), corrected.network_sigma)
 
-    def _restore_settled(self, everything: bool = False) -> set[int]:
-        """The stale keyframes that the odometry's bundle adjustment no longer holds in its window
-        (all of them with ``everything``: the stream's end) densified again from their landmarks,
-        once: a keyframe is adjusted with each of the window's next keyframes, and densifying and
-        re-fusing it after each adjustment cost more than the rest of the loop. Until then the
-        map holds its first pointmap, at the pose the graph gives it. Returns the keyframes."""
-        recent = set(sorted(self.keyframes)[-self.geo.config.odometry.window - 1:])
+    def _restore_settled(self, refined: Iterable[int], everything: bool = False) -> set[int]:
+        """The map's ``refined`` keyframes marked stale; then the stale keyframes that the
+        odometry's bundle adjustment no longer holds in its window (all of them with
+        ``everything``: the stream's end) densified again from their landmarks, once: a keyframe
+        is adjusted with each of the window's next keyframes, and densifying and re-fusing it
+        after each adjustment cost more than the rest of the loop. Until then the map holds its
+        first pointmap, at the pose the graph gives it. Returns the keyframes densified."""
+        if self.fmap is not None:
+            self._stale.update(k for k in refined if k in self.fmap)
+        # (keyframes enter in ascending ids: the newest are the last)
+        recent = set(itertools.islice(reversed(self.keyframes), self.geo.config.odometry.window + 1))
         done = {k for k in self._stale if everything or k not in recent}
         for k in sorted(done):
             self._restore(k)
