@@ -7,7 +7,7 @@ with Gaussian position noise of ``--noise`` millimetres (metric, before shrinkin
 ``--runs`` directory holding a run of the same recording, the run's own trajectory (its window
 poses, interpolated). Printed: the recovered scale as a share of the true one (1.000 is exact;
 the truth of a run is its Sim(3) alignment's scale), "-" where ``initialise`` declines (too
-little excitation, gravity off, the scale's standard error over its gate), "n/a" where there
+little excitation, gravity off, the scale's standard error over ``max_scale_error``), "n/a" where there
 is no run or it never translated.
 
     .venv/bin/python bench/vi_init.py [--data data/val] [--demo data/demo.h5] [--runs DIR ...]
@@ -31,7 +31,8 @@ SHRINK = 3.0  # metres per visual unit
 def recovered(inertial: Inertial, times: np.ndarray, T_wc: np.ndarray, truth: float) -> str:
     """``initialise`` on poses ``T_wc`` at ``times``: its scale over ``truth``, or "-"."""
     init = initialise(inertial, list(range(len(times))), list(times), list(T_wc))
-    return "-" if init is None else f"{init.scale / truth:.3f}"
+    declined = init is None or init.scale_sigma > inertial.config.max_scale_error
+    return "-" if declined else f"{init.scale / truth:.3f}"
 
 
 def row(path: Path, spans: list[float], gap: float, noise_mm: list[float], runs: list[Path]) -> list[str] | None:

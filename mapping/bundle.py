@@ -62,11 +62,31 @@ def reprojection_errors(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarra
     return err
 
 
+@dataclass(frozen=True)
+class Adjusted:
+    """A bundle adjustment's result: the refined poses and points, and the graph's final error
+    (half the whitened residuals' sum of squares, robust kernels applied)."""
+
+    poses: dict[int, np.ndarray]
+    points: dict[int, np.ndarray]
+    cost: float
+
+
 def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], obs: Observations,
                   K: np.ndarray, fixed: set[int], config: BundleConfig = BundleConfig(),
                   scale_anchor: tuple[int, int] | None = None, inertial: InertialTerms | None = None,
-                  rotations: list[tuple[int, int, np.ndarray, float]] = ()
+                  rotations: list[tuple[int, int, np.ndarray, float]] = (), fixed_rotation_sigma: float | None = None
                   ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """:func:`adjust`'s poses and points."""
+    result = adjust(T_wc, points, obs, K, fixed, config, scale_anchor, inertial, rotations, fixed_rotation_sigma)
+    return result.poses, result.points
+
+
+def adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], obs: Observations,
+           K: np.ndarray, fixed: set[int], config: BundleConfig = BundleConfig(),
+           scale_anchor: tuple[int, int] | None = None, inertial: InertialTerms | None = None,
+           rotations: list[tuple[int, int, np.ndarray, float]] = (),
+           fixed_rotation_sigma: float | None = None) -> Adjusted:
     """Refine the keyframe poses ``T_wc`` (4x4) and landmark ``points`` (3,) from ``obs``.
 
     Returns the refined poses (fixed ones unchanged) and points. Every observed keyframe and
@@ -76,13 +96,16 @@ def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], ob
     its keyframes, which set the scale) one fixed keyframe is enough; its velocities and biases
     are updated in place with the solution. ``rotations``: ``(a, b, R_ab, sigma)``, a measured
     rotation of keyframe ``b`` in keyframe ``a``'s frame (the gyro's) held at ``sigma`` radians.
+    ``fixed_rotation_sigma``: the fixed keyframes' rotations are held this loosely (radians) and
+    come back as solved (with the IMU: the gravity direction left to it).
     """
     cal = gtsam.Cal3_S2(float(K[0, 0]), float(K[1, 1]), float(K[0, 1]), float(K[0, 2]), float(K[1, 2]))
     pix = gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma)
     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(config.huber_k), pix)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
-    prior = gtsam.noiseModel.Isotropic.Sigma(6, config.fixed_sigma)
+    prior = gtsam.noiseModel.Diagonal.Sigmas(np.array([config.fixed_sigma if fixed_rotation_sigma is None
+                                                        else fixed_rotation_sigma] * 3 + [config.fixed_sigma] * 3))
     for kf, T in T_wc.items():
         pose = gtsam.Pose3(np.asarray(T, dtype=np.float64))
         values.insert(_X(kf), pose)
@@ -108,14 +131,16 @@ def bundle_adjust(T_wc: dict[int, np.ndarray], points: dict[int, np.ndarray], ob
     try:
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
     except RuntimeError:  # an indeterminate system (too few observations): keep the input
-        return dict(T_wc), dict(points)
-    poses = {kf: (T_wc[kf] if kf in fixed else result.atPose3(_X(kf)).matrix()) for kf in T_wc}
+        return Adjusted(dict(T_wc), dict(points), float("inf"))
+    held = fixed if fixed_rotation_sigma is None else set()
+    poses = {kf: (T_wc[kf] if kf in held else result.atPose3(_X(kf)).matrix()) for kf in T_wc}
     pts = {j: result.atPoint3(_L(j)) for j in points}
     if inertial is not None:
         inertial.velocity, inertial.bias = inertial.read(result)
+    cost = float(graph.error(result))
     if scale_anchor is not None:
         _rescale_about(poses, pts, scale_anchor, dist, fixed)
-    return poses, pts
+    return Adjusted(poses, pts, cost)
 
 
 def _add_rotation(graph: gtsam.NonlinearFactorGraph, T_wc: dict[int, np.ndarray], a: int, b: int,

@@ -8,7 +8,10 @@ initialisation, and the IMU terms of the keyframe bundle adjustment.
 * **Initialisation** (:func:`initialise`, after Qin & Shen, VINS-Mono 2018): the gyroscope bias
   from the keyframes' visual rotations, then one linear least-squares solve for the keyframes'
   velocities, gravity and the visual map's metric scale, refined on the sphere ``|g| = 9.81``.
-  The result is the similarity that makes the visual world metric and gravity-aligned.
+  The result is the similarity that makes the visual world metric and gravity-aligned. The
+  odometry then searches the scale about it with the tracks and the IMU in one adjustment
+  (``Odometry._search_scale``, :func:`profile_minimum`): the linear solve takes the visual
+  positions as exact, and their errors bias its scale low.
 * **Bundle terms** (:class:`InertialTerms`): ``CombinedImuFactor`` between consecutive keyframes
   (a bias random-walk factor and loose velocity priors where the IMU has a gap), priors on the
   velocity and bias of keyframes held fixed, read back after the solve.
@@ -19,6 +22,7 @@ from __future__ import annotations
 import bisect
 import logging
 from dataclasses import dataclass, field
+from typing import Callable
 
 import gtsam
 import numpy as np
@@ -45,9 +49,19 @@ class InertialConfig:
     init_solve_gap_s: float = 0.2  # the scale and gravity are solved on frames at least this far apart (0: all)
     init_position_sigma: float = 0.01  # noise of the initialisation's position equations (m)
     init_velocity_sigma: float = 0.01  # ... of its velocity equations (m/s)
+    gauge_tilt_sigma: float = 0.05  # the rotation prior (rad) of the one keyframe holding the whole map in the search, the start's
+    # adjustment and the refinements: the IMU refines gravity's direction (yaw stays held)
     refine_keyframes: int = 10  # after it, the whole map is adjusted at each of this many keyframes
     max_gravity_error: float = 0.2  # the unconstrained gravity's norm within this share of 9.81
-    max_scale_error: float = 0.1  # the scale's standard error must be under this share of it
+    max_scale_error: float = 0.1  # the linear solve's scale is taken where the search's is not, with a standard error under this share
+    search_scale_error: float = 0.1  # the scale search's (the whole map adjusted with the IMU) standard error in log must be under this
+    search_from_error: float = 1.0  # ... which starts from the linear solve's scale when its standard error is under this share
+    search_pixel_sigma: float = 3.0  # ... a track observation's pixel sigma in it
+    search_step: float = 1.15  # ... its step (a factor on the scale)
+    search_keyframes: int = 5  # ... made on maps of at least this many keyframes (fewer hold too little shape)
+    search_landmarks: int = 300  # ... the landmarks in it (the longest tracks)
+    search_iterations: int = 5  # ... Levenberg-Marquardt iterations at each scale (from a consistent map: few are needed)
+    search_backoff_s: float = 0.1  # ... after a map's n-th search that could not tell, none for n times this (s)
     init_agreement: float = 0.05  # accepted once two tries in a row agree on the scale within this share
     max_acc_bias: float = 1.5  # an accelerometer bias found larger (m/s^2): too little excitation yet
     max_gap_s: float = 0.05  # a longer stretch without samples breaks preintegration
@@ -202,6 +216,8 @@ class Initialisation:
     velocities: dict[int, np.ndarray]  # keyframe -> velocity in the aligned world (m/s)
     bias: np.ndarray  # [acc, gyro]
     gravity_error: float  # | |g| estimated freely / 9.81 - 1 |
+    scale_sigma: float  # the scale's standard error over the scale (the stated noise, inflated by the fit's residual)
+    method: str = "linear"  # what found the scale: "linear" (this solve) or "search" (the odometry's, with the tracks)
 
 
 def gyro_bias(inertial: Inertial, times: list[float], R_wc: list[np.ndarray], iterations: int = 4) -> np.ndarray:
@@ -347,8 +363,8 @@ def initialise(inertial: Inertial, ids: list[int], times: list[float], T_wc: lis
     g = GRAVITY * g / np.linalg.norm(g)
     log.debug("visual-inertial initialisation over %.2f s: scale %.4g +- %.2g, accelerometer bias %s",
               times[-1] - times[0], s, s_sigma, np.round(ba, 3))
-    if not (s > 0 and np.isfinite(s)) or np.linalg.norm(ba) > c.max_acc_bias or s_sigma > c.max_scale_error * s:
-        return None  # too little excitation yet: the scale is not determined
+    if not (s > 0 and np.isfinite(s)) or np.linalg.norm(ba) > c.max_acc_bias:
+        return None  # too little excitation yet: the bias takes what the motion should explain
     R = gravity_alignment(g)
     bias = np.concatenate([ba, bg])
     velocities = {}
@@ -359,7 +375,37 @@ def initialise(inertial: Inertial, ids: list[int], times: list[float], T_wc: lis
             pim = inertial.preintegrate(times[j], all_times[i], bias)
             v = v + g * pim.deltaTij() + R_wc[j] @ pim.deltaVij()
         velocities[k] = R @ v
-    return Initialisation(R, float(s), velocities, bias, gravity_error)
+    return Initialisation(R, float(s), velocities, bias, gravity_error, float(s_sigma / s))
+
+
+def profile_minimum(cost: Callable[[float], float], x0: float, step: float, max_evals: int = 7
+                    ) -> tuple[float, float] | None:
+    """The minimum of a one-dimensional ``cost`` (half a chi-square, as gtsam's graph error) near
+    ``x0`` and its standard error: evaluated at ``x0`` and a ``step`` either side, walked downhill
+    until the lowest value has a neighbour on each side, then the vertex and curvature of the
+    parabola through the three (``sigma = 1 / sqrt(f'')``). None when the lowest is not bracketed
+    within ``max_evals`` evaluations or the three are not convex."""
+    f: dict[int, float] = {}
+
+    def at(i: int) -> float:
+        if i not in f:
+            f[i] = cost(x0 + i * step)
+        return f[i]
+
+    at(-1), at(0), at(1)
+    while len(f) < max_evals:
+        i = min(f, key=f.get)
+        if min(f) < i < max(f):
+            break
+        at(i - 1 if i == min(f) else i + 1)
+    i = min(f, key=f.get)
+    if not min(f) < i < max(f):
+        return None
+    lo, mid, hi = f[i - 1], f[i], f[i + 1]
+    second = lo - 2.0 * mid + hi
+    if not (np.isfinite(second) and second > 0):
+        return None
+    return x0 + step * (i - 0.5 * (hi - lo) / second), float(step / np.sqrt(second))
 
 
 def _spaced(times: list[float], gap: float) -> list[int]:

@@ -43,9 +43,11 @@ whether the window became a keyframe. No trained weight is involved.
   placed alike in an earlier map (:meth:`merge`), the whole young map is moved into that
   world by the similarity found (the step's ``merged``; counted in ``merged``), as ORB-SLAM's
   Atlas merges maps.
-* **With an IMU** (``mapping.inertial``): once a map has ``init_keyframes`` keyframes, the
+* **With an IMU** (``mapping.inertial``): once a map spans ``init_min_span_s``, the
   visual-inertial initialisation finds gravity, the metric scale, the velocities and the gyro
-  bias, and the whole odometry world is mapped once by that similarity (the step's ``aligned``);
+  bias (the linear solve, then the scale at which the whole map's bundle adjustment with the IMU
+  costs least: :meth:`_search_scale`), taken once two tries in a row agree, and the whole
+  odometry world is mapped once by that similarity (the step's ``aligned``);
   from then on the local bundle adjustment holds IMU factors between consecutive keyframes (the
   scale needs no anchor, and a reset map stays tied to the old one through them), tracking is
   predicted by the IMU, and held windows are carried by it. Before that the gyroscope turns held
@@ -73,8 +75,8 @@ import numpy as np
 
 import gtsam
 
-from .bundle import BundleConfig, Observations, bundle_adjust, reprojection_errors
-from .inertial import Inertial, InertialTerms, initialise, make_bias
+from .bundle import BundleConfig, Observations, adjust, bundle_adjust, reprojection_errors
+from .inertial import Inertial, Initialisation, InertialTerms, initialise, make_bias, profile_minimum
 from .places import PlaceMatch, PlacesConfig
 from .resection import fuse_rotation, refine_pose, translation_given_rotation
 from .sim3 import Sim3, so3_log
@@ -269,6 +271,7 @@ class Odometry:
         self.vi: dict | None = None  # the visual-inertial initialisation's figures, once made
         self._map_start = 0  # first keyframe of the current map (since the last LOST)
         self._vi_try: tuple[int, float | None] = (-1, None)  # the last initialisation try: (map, its scale)
+        self._search_wait: tuple[int, float, int] = (-1, 0.0, 0)  # (map, no scale search before this time, failed ones)
         self._tracked: list[tuple[float, np.ndarray]] = []  # the current map's tracked windows (initialisation)
         self._propagation: tuple[int, float, gtsam.PreintegratedCombinedMeasurements] | None = None
         self._last_gyro: tuple[tuple, np.ndarray] | None = None  # ((t0, t1, bias), the gyro's rotation)
@@ -425,7 +428,8 @@ class Odometry:
         if len(ids) < 2 or len(frames) < ic.init_frames or frames[-1][0] - frames[0][0] < ic.init_min_span_s:
             return None
         init = initialise(self.inertial, list(range(len(frames))), [t for t, _, _ in frames], [T for _, T, _ in frames])
-        previous, self._vi_try = self._vi_try, (self._map_start, init.scale if init is not None else None)
+        init = None if init is None else self._searched(init, frames)
+        previous, self._vi_try = self._vi_try, (self._map_start, None if init is None else init.scale)
         if init is None or previous[0] != self._map_start or previous[1] is None \
                 or abs(init.scale / previous[1] - 1.0) > ic.init_agreement:
             return None  # the scale is trusted once a try with one more keyframe confirms it
@@ -436,10 +440,81 @@ class Odometry:
                 self.keyframes[k].velocity = init.velocities[i]
                 self.keyframes[k].bias = init.bias.copy()
         self.vi = {"t_s": frames[-1][0], "frames": len(frames), "scale": init.scale,
-                   "gravity_error": init.gravity_error, "initial_bias": init.bias.tolist()}
+                   "gravity_error": init.gravity_error, "initial_bias": init.bias.tolist(),
+                   "scale_sigma": init.scale_sigma, "scale_method": init.method}
         ids = [k for k in ids if self.keyframes[k].velocity is not None]
         self._local_bundle(ids[-1], chain=ids, first_bias_prior=True)
         return G
+
+    def _searched(self, init: Initialisation, frames: list[tuple[float, np.ndarray, int | None]]
+                  ) -> Initialisation | None:
+        """A try's result: the scale search's (:meth:`_search_scale`) where its standard error is
+        under ``search_scale_error``; else the linear solve ``init`` where its own is under
+        ``max_scale_error`` (a map of few keyframes gives the search too little to hold its
+        shape); else None. A search costs a few whole-map adjustments, so after each one that
+        could not tell, the next waits longer (``search_backoff_s``): a motion that never gives the
+        scale does not cost its price at every keyframe."""
+        ic = self.inertial.config
+        t = frames[-1][0]
+        start, after, failed = self._search_wait if self._search_wait[0] == self._map_start else (self._map_start, t, 0)
+        if init.scale_sigma <= ic.search_from_error and t >= after:
+            found = self._search_scale(init, frames)
+            if found is not None and found.scale_sigma <= ic.search_scale_error:
+                self._search_wait = (start, t, failed)
+                return found
+            failed += 1  # the n-th search of this map that could not tell: the next waits n times search_backoff_s
+            after = t + failed * ic.search_backoff_s
+        self._search_wait = (start, after, failed)
+        return init if init.scale_sigma <= ic.max_scale_error else None
+
+    def _search_scale(self, init: Initialisation, frames: list[tuple[float, np.ndarray, int | None]]
+                      ) -> Initialisation | None:
+        """The scale at which the start's keyframes, their landmarks and the IMU agree best, and its
+        standard error (in log, as ``scale_sigma``): the whole map's bundle adjustment with the IMU at scales about the
+        linear solve's ``init``, the scale held by a range between the first and last keyframe
+        (:func:`profile_minimum` of its final error), the first keyframe's rotation (gravity's
+        direction) within ``gauge_tilt_sigma``. The linear solve takes the visual positions as
+        exact; here they bend as far as the tracks allow (``search_pixel_sigma``), so the scale is
+        found where the IMU no longer has to bend them. Returns ``init`` with the scale found, and
+        the gravity, velocities and bias of the adjustment nearest it, for the keyframes."""
+        ic = self.inertial.config
+        index = {k: i for i, (_, _, k) in enumerate(frames) if k is not None}
+        chain = list(index)
+        obs = self._observations(chain, outside=False) if len(chain) >= ic.search_keyframes else None
+        if obs is None:
+            return None
+        ids, seen = np.unique(obs.lm, return_counts=True)
+        if len(ids) > ic.search_landmarks:  # the longest tracks
+            ids = ids[np.argsort(-seen, kind="stable")[:ic.search_landmarks]]
+            keep = np.isin(obs.lm, ids)
+            obs = Observations(obs.kf[keep], obs.lm[keep], obs.uv[keep])
+        points = {int(j): self.landmarks[int(j)] for j in ids}
+        bundle = replace(self.config.bundle, pixel_sigma=ic.search_pixel_sigma, iterations=ic.search_iterations)
+        bias = np.concatenate([np.zeros(3), init.bias[3:]])  # the accelerometer's prior: a calibrated IMU's, not the solve's
+        solved: dict[float, Initialisation] = {}
+
+        def cost(log_s: float) -> float:
+            G = Sim3(init.R, np.zeros(3), float(np.exp(log_s)))
+            poses = {k: (G @ Sim3.from_pose(self.keyframes[k].T_wc, 1.0)).T_wc for k in chain}
+            pts = {j: G.s * (G.R @ X) for j, X in points.items()}
+            terms = InertialTerms(self.inertial, chain, {k: self.keyframes[k].t_s for k in chain},
+                                  {k: init.velocities[index[k]] * (G.s / init.scale) for k in chain},
+                                  {k: bias for k in chain}, set(), (ic.bias_acc_sigma, ic.bias_gyro_sigma))
+            out = adjust(poses, pts, obs, self.K, {chain[0]}, bundle, scale_anchor=(chain[0], chain[-1]),
+                         inertial=terms, fixed_rotation_sigma=ic.gauge_tilt_sigma)
+            tilt = out.poses[chain[0]][:3, :3] @ poses[chain[0]][:3, :3].T
+            solved[log_s] = replace(init, R=tilt @ init.R, scale=G.s,
+                                    velocities={index[k]: tilt @ terms.velocity[k] for k in chain},
+                                    bias=terms.bias[chain[0]])
+            return out.cost
+
+        found = profile_minimum(cost, float(np.log(init.scale)), float(np.log(ic.search_step)))
+        if found is None:
+            return None
+        nearest = solved[min(solved, key=lambda x: abs(x - found[0]))]
+        s = float(np.exp(found[0]))
+        return replace(nearest, scale=s, velocities={i: v * (s / nearest.scale) for i, v in nearest.velocities.items()},
+                       scale_sigma=found[1], method="search")
 
     def _init_frames(self) -> list[tuple[float, np.ndarray, int | None]]:
         """``(t, T_wc, keyframe id or None)`` of the current map's keyframes (bundle-adjusted)
@@ -1042,25 +1117,10 @@ class Odometry:
         c = self.config
         window = self._window(n) if chain is None else chain
         lm = self.landmarks
-        kf_rows, lm_rows, uv_rows = [], [], []
-        for k, kfr in self.keyframes.items():
-            if k not in window and k < window[0] - 2 * c.window and k not in self._anchors:
-                continue
-            sel = np.fromiter((int(j) in lm for j in kfr.ids), bool, len(kfr.ids))
-            if k < self._map_start:
-                sel[np.flatnonzero(sel)[~self._agreeing(kfr, kfr.ids[sel], kfr.uv[sel])]] = False
-            kf_rows.append(np.full(sel.sum(), k))
-            lm_rows.append(kfr.ids[sel])
-            uv_rows.append(kfr.uv[sel])
-        obs = Observations(np.concatenate(kf_rows), np.concatenate(lm_rows), np.concatenate(uv_rows))
-        seen_in_window = np.unique(obs.lm[np.isin(obs.kf, window)])
-        n_obs = np.bincount(np.searchsorted(seen_in_window, obs.lm[np.isin(obs.lm, seen_in_window)]),
-                            minlength=len(seen_in_window))
-        points_ids = seen_in_window[n_obs >= 2]
-        keep = np.isin(obs.lm, points_ids)
-        obs = Observations(obs.kf[keep], obs.lm[keep], obs.uv[keep])
-        if len(points_ids) < c.min_pnp_inliers:
+        obs = self._observations(window)
+        if obs is None:
             return []
+        points_ids = np.unique(obs.lm)
         used = sorted(set(obs.kf.tolist()))
         terms = self._inertial_terms(window, first_bias_prior)
         anchor = None  # fewer than two fixed keyframes: the scale is kept by a range factor
@@ -1083,8 +1143,10 @@ class Odometry:
         points = {int(j): lm[int(j)] for j in points_ids}
         rotations = [] if terms is not None else self._gyro_rotations(used)  # (IMU factors hold the rotation)
         bundle = c.bundle if terms is None else replace(c.bundle, pixel_sigma=self.inertial.config.visual_pixel_sigma)
+        # the whole map with the IMU, held by its first keyframe alone: gravity's direction is the IMU's to refine
+        tilt = self.inertial.config.gauge_tilt_sigma if terms is not None and chain is not None and fixed == {used[0]} else None
         poses, points = bundle_adjust(poses, points, obs, self.K, fixed, bundle, scale_anchor=anchor,
-                                      inertial=terms, rotations=rotations)
+                                      inertial=terms, rotations=rotations, fixed_rotation_sigma=tilt)
         if terms is not None:
             for k in terms.ids:
                 self.keyframes[k].velocity, self.keyframes[k].bias = terms.velocity[k], terms.bias[k]
@@ -1095,7 +1157,33 @@ class Odometry:
         bad = np.unique(obs.lm[err > c.max_reprojection_px])
         for j in bad:
             lm.pop(int(j), None)
-        return [k for k in used if k not in fixed]
+        return [k for k in used if k not in fixed or tilt is not None]
+
+    def _observations(self, window: list[int], outside: bool = True) -> Observations | None:
+        """The observations of the landmarks seen at least twice, one of them from ``window``;
+        with ``outside``, also from keyframes near the window (keyframes of an earlier map: only
+        those that agree with this one). None when too few landmarks."""
+        lm = self.landmarks
+        kf_rows, lm_rows, uv_rows = [], [], []
+        members = set(window)
+        for k, kfr in self.keyframes.items():
+            if k not in members and (not outside or k < window[0] - 2 * self.config.window and k not in self._anchors):
+                continue
+            sel = np.fromiter((int(j) in lm for j in kfr.ids), bool, len(kfr.ids))
+            if k < self._map_start:
+                sel[np.flatnonzero(sel)[~self._agreeing(kfr, kfr.ids[sel], kfr.uv[sel])]] = False
+            kf_rows.append(np.full(sel.sum(), k))
+            lm_rows.append(kfr.ids[sel])
+            uv_rows.append(kfr.uv[sel])
+        obs = Observations(np.concatenate(kf_rows), np.concatenate(lm_rows), np.concatenate(uv_rows))
+        seen_in_window = np.unique(obs.lm[np.isin(obs.kf, window)])
+        n_obs = np.bincount(np.searchsorted(seen_in_window, obs.lm[np.isin(obs.lm, seen_in_window)]),
+                            minlength=len(seen_in_window))
+        points_ids = seen_in_window[n_obs >= 2]
+        if len(points_ids) < self.config.min_pnp_inliers:
+            return None
+        keep = np.isin(obs.lm, points_ids)
+        return Observations(obs.kf[keep], obs.lm[keep], obs.uv[keep])
 
     def refine(self) -> list[int]:
         """At the end of a stream: a bundle adjustment over the current map's last

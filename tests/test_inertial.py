@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import gtsam
 import numpy as np
 import pytest
 
 from event3r_stream.imu import ImuNoise, ImuSamples
-from event3r_stream.mapping.inertial import Inertial, InertialConfig, gravity_alignment, initialise
+from event3r_stream.mapping.geometry import umeyama
+from event3r_stream.mapping.inertial import Inertial, InertialConfig, gravity_alignment, initialise, profile_minimum
 from event3r_stream.mapping.odometry import HELD, ROTATION, Odometry, OdometryConfig
 from event3r_stream.mapping.sim3 import so3_log
 
@@ -183,9 +186,9 @@ def test_visual_inertial_odometry_is_metric_and_gravity_aligned():
 def test_tracks_that_drift_count_for_less_against_the_imu():
     """Tracks whose pixels drift (0.3 px a window at random, each along its own track): with each
     observation counted at 1 px in the adjustments with the IMU, the many correlated track errors
-    outweigh the IMU, and the scale and the accelerometer bias bend to them; at the default 12 px
-    (``visual_pixel_sigma``) the scale is nearer 1, the bias nearer the simulated one and the
-    trajectory no worse."""
+    outweigh the IMU, and the accelerometer bias bends to them; at the default 12 px
+    (``visual_pixel_sigma``) the bias is nearer the simulated one (0.005 against 0.05 m/s^2), the
+    trajectory no worse and the scale within 1 %."""
     samples = motion.imu(7.2, bias=BIAS, noise=ImuNoise())
     out = {}
     for sigma in (1.0, InertialConfig().visual_pixel_sigma):
@@ -197,7 +200,7 @@ def test_tracks_that_drift_count_for_less_against_the_imu():
         out[sigma] = (abs(m["scale"] - 1), float(np.linalg.norm(bias[:3] - BIAS[:3])), m["ate_rmse"] / m["path_length"])
     (s1, b1, a1), (s12, b12, a12) = out[1.0], out[InertialConfig().visual_pixel_sigma]
     assert InertialConfig().visual_pixel_sigma > 1.0
-    assert s12 < 0.5 * s1 and b12 < 0.7 * b1 and a12 <= a1, out
+    assert s12 < 0.01 and b12 < 0.5 * b1 and a12 <= a1, out
 
 
 def test_the_initialisation_waits_for_a_second_try_to_confirm_its_scale(monkeypatch):
@@ -207,13 +210,19 @@ def test_the_initialisation_waits_for_a_second_try_to_confirm_its_scale(monkeypa
     import event3r_stream.mapping.odometry as odometry
 
     tries = []
+    searched = Odometry._searched
 
-    def recorded(inertial, ids, times, T_wc):
-        init = initialise(inertial, ids, times, T_wc)
-        tries.append((times[-1], None if init is None else init.scale))
-        return init
+    def recorded(inertial, ids, times, T_wc):  # every try, None until the search (or the linear gate) passes it
+        tries.append((times[-1], None))
+        return initialise(inertial, ids, times, T_wc)
+
+    def recorded_search(self, init, frames):
+        out = searched(self, init, frames)
+        tries[-1] = (tries[-1][0], None if out is None else out.scale)
+        return out
 
     monkeypatch.setattr(odometry, "initialise", recorded)
+    monkeypatch.setattr(Odometry, "_searched", recorded_search)
     samples = motion.imu(7.2, bias=BIAS, noise=ImuNoise())
     odo, *_ = _odometry_run(samples)
     assert odo.vi is not None
@@ -351,3 +360,72 @@ def test_a_map_starts_on_the_gyros_rotation():
             err.append(np.degrees(np.linalg.norm(so3_log(R_ab.T @ true))))
         errors[name] = float(np.mean(err))
     assert errors["gyro"] < 0.2 * errors["essential matrix"], errors
+
+
+def test_profile_minimum_finds_the_vertex_and_width_of_a_parabola():
+    """Half a chi-square in one unknown, minimum 0.37 and standard error 0.08: found from 0 by
+    walking downhill in steps of 0.14; a cost that keeps falling, or a concave one, gives None."""
+    calls = []
+
+    def cost(x: float) -> float:
+        calls.append(x)
+        return 3.0 + 0.5 * ((x - 0.37) / 0.08) ** 2
+
+    x, sigma = profile_minimum(cost, 0.0, 0.14)
+    assert x == pytest.approx(0.37, abs=1e-9) and sigma == pytest.approx(0.08, rel=1e-9)
+    assert max(calls) > 0.37 and len(calls) <= 7
+    assert profile_minimum(lambda x: -x, 0.0, 0.1) is None  # not bracketed in 7 evaluations
+    assert profile_minimum(lambda x: -x * x, 0.0, 0.1) is None  # a maximum, not a minimum
+
+
+def test_the_scale_search_finds_the_scale_a_linear_solve_missed(monkeypatch):
+    """The odometry over the analytic motion with drifting tracks, its start held off (every gate
+    at 0), then the scale search from the linear solve's result made 30 % too small or 40 % too
+    large (the linear solve's dilution gives a third low on the validation set): the whole map's
+    adjustment with the IMU finds the map's true scale within 3 % either way. Held off, the
+    searches back off: fewer than the tries."""
+    import event3r_stream.mapping.odometry as odometry
+
+    counts = {"tries": 0, "searches": 0}
+    search = Odometry._search_scale
+
+    def tried(inertial, ids, times, T_wc):
+        counts["tries"] += 1
+        return initialise(inertial, ids, times, T_wc)
+
+    def searched(self, init, frames):
+        counts["searches"] += 1
+        return search(self, init, frames)
+
+    monkeypatch.setattr(odometry, "initialise", tried)
+    monkeypatch.setattr(Odometry, "_search_scale", searched)
+    samples = motion.imu(7.2, bias=BIAS, noise=ImuNoise())
+    odo, *_ = _odometry_run(samples, duration=3.0, drift_px=0.3,
+                            config=InertialConfig(max_scale_error=0.0, search_scale_error=0.0))
+    assert odo.vi is None and 2 <= counts["searches"] < 0.7 * counts["tries"], counts
+    frames = odo._init_frames()
+    keyframes = [k for _, _, k in frames if k is not None]
+    centres = np.stack([odo.keyframes[k].T_wc[:3, 3] for k in keyframes])
+    truth = umeyama(centres, np.stack([motion.pose(odo.keyframes[k].t_s)[:3, 3] for k in keyframes])).s
+    init = initialise(odo.inertial, list(range(len(frames))), [t for t, _, _ in frames], [T for _, T, _ in frames])
+    for wrong in (0.7, 1.4):
+        start = replace(init, scale=init.scale * wrong, velocities={i: v * wrong for i, v in init.velocities.items()})
+        found = search(odo, start, frames)
+        assert found is not None and found.method == "search"
+        assert found.scale / truth == pytest.approx(1.0, rel=0.03), (wrong, init.scale / truth, found.scale / truth)
+
+
+def test_the_imu_refines_the_direction_of_gravity_a_start_left():
+    """The whole map's adjustments after the start hold their first keyframe's position and, within
+    ``gauge_tilt_sigma``, its rotation: the IMU corrects the gravity direction the start found. Held
+    exactly instead, the error stays in the map's tilt and the biases take it up (the gyroscope's
+    off by several mrad/s)."""
+    samples = motion.imu(7.2, bias=BIAS, noise=ImuNoise())
+    err = {}
+    for sigma in (InertialConfig().gauge_tilt_sigma, 1e-6):
+        odo, *_ = _odometry_run(samples, config=InertialConfig(gauge_tilt_sigma=sigma))
+        bias = odo.keyframes[max(odo.keyframes)].bias
+        err[sigma] = (float(np.abs(bias[3:] - BIAS[3:]).max()), float(np.linalg.norm(bias[:3] - BIAS[:3])))
+    (gyro, acc), (gyro_held, acc_held) = err[InertialConfig().gauge_tilt_sigma], err[1e-6]
+    assert gyro < 2e-3 and acc < 0.02, err
+    assert gyro_held > 1.5 * gyro and acc_held > 1.5 * acc, err
