@@ -8,10 +8,10 @@ initialisation, and the IMU terms of the keyframe bundle adjustment.
 * **Initialisation** (:func:`initialise`, after Qin & Shen, VINS-Mono 2018): the gyroscope bias
   from the keyframes' visual rotations, then one linear least-squares solve for the keyframes'
   velocities, gravity and the visual map's metric scale, refined on the sphere ``|g| = 9.81``.
-  The result is the similarity that makes the visual world metric and gravity-aligned. The
-  odometry then searches the scale about it with the tracks and the IMU in one adjustment
-  (``Odometry._search_scale``, :func:`profile_minimum`): the linear solve takes the visual
-  positions as exact, and their errors bias its scale low.
+  The result is the similarity that makes the visual world metric and gravity-aligned. Where
+  its scale's standard error is large, the odometry searches the scale about it with the tracks
+  and the IMU in one adjustment (``Odometry._search_scale``, :func:`profile_minimum`): the linear
+  solve takes the visual positions as exact, and their errors bias its scale low.
 * **Bundle terms** (:class:`InertialTerms`): ``CombinedImuFactor`` between consecutive keyframes
   (a bias random-walk factor and loose velocity priors where the IMU has a gap), priors on the
   velocity and bias of keyframes held fixed, read back after the solve.
@@ -53,7 +53,7 @@ class InertialConfig:
     # adjustment and the refinements: the IMU refines gravity's direction (yaw stays held)
     refine_keyframes: int = 10  # after it, the whole map is adjusted at each of this many keyframes
     max_gravity_error: float = 0.2  # the unconstrained gravity's norm within this share of 9.81
-    max_scale_error: float = 0.1  # the linear solve's scale is taken where the search's is not, with a standard error under this share
+    max_scale_error: float = 0.1  # the linear solve's scale is taken where its standard error is under this share (else searched)
     search_scale_error: float = 0.1  # the scale search's (the whole map adjusted with the IMU) standard error in log must be under this
     search_from_error: float = 1.0  # ... which starts from the linear solve's scale when its standard error is under this share
     search_pixel_sigma: float = 3.0  # ... a track observation's pixel sigma in it

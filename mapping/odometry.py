@@ -45,8 +45,9 @@ whether the window became a keyframe. No trained weight is involved.
   Atlas merges maps.
 * **With an IMU** (``mapping.inertial``): once a map spans ``init_min_span_s``, the
   visual-inertial initialisation finds gravity, the metric scale, the velocities and the gyro
-  bias (the linear solve, then the scale at which the whole map's bundle adjustment with the IMU
-  costs least: :meth:`_search_scale`), taken once two tries in a row agree, and the whole
+  bias (the linear solve; where it cannot tell the scale, the scale at which the whole map's
+  bundle adjustment with the IMU costs least: :meth:`_search_scale`), taken once two tries in a
+  row agree, and the whole
   odometry world is mapped once by that similarity (the step's ``aligned``);
   from then on the local bundle adjustment holds IMU factors between consecutive keyframes (the
   scale needs no anchor, and a reset map stays tied to the old one through them), tracking is
@@ -448,24 +449,26 @@ class Odometry:
 
     def _searched(self, init: Initialisation, frames: list[tuple[float, np.ndarray, int | None]]
                   ) -> Initialisation | None:
-        """A try's result: the scale search's (:meth:`_search_scale`) where its standard error is
-        under ``search_scale_error``; else the linear solve ``init`` where its own is under
-        ``max_scale_error`` (a map of few keyframes gives the search too little to hold its
-        shape); else None. A search costs a few whole-map adjustments, so after each one that
-        could not tell, the next waits longer (``search_backoff_s``): a motion that never gives the
-        scale does not cost its price at every keyframe."""
+        """A try's result: the linear solve ``init`` where its standard error is under
+        ``max_scale_error`` (small errors dilute it little); else the scale search's
+        (:meth:`_search_scale`) where its own is under ``search_scale_error``; else None. A search
+        costs a few whole-map adjustments, so after each one that could not tell, the next waits
+        longer (``search_backoff_s``): a motion that never gives the scale does not cost its price
+        at every keyframe."""
         ic = self.inertial.config
+        if init.scale_sigma <= ic.max_scale_error:
+            return init
         t = frames[-1][0]
         start, after, failed = self._search_wait if self._search_wait[0] == self._map_start else (self._map_start, t, 0)
+        found = None
         if init.scale_sigma <= ic.search_from_error and t >= after:
             found = self._search_scale(init, frames)
-            if found is not None and found.scale_sigma <= ic.search_scale_error:
-                self._search_wait = (start, t, failed)
-                return found
-            failed += 1  # the n-th search of this map that could not tell: the next waits n times search_backoff_s
-            after = t + failed * ic.search_backoff_s
+            if found is None or found.scale_sigma > ic.search_scale_error:
+                found = None
+                failed += 1  # the n-th search of this map that could not tell: the next waits n times search_backoff_s
+                after = t + failed * ic.search_backoff_s
         self._search_wait = (start, after, failed)
-        return init if init.scale_sigma <= ic.max_scale_error else None
+        return found
 
     def _search_scale(self, init: Initialisation, frames: list[tuple[float, np.ndarray, int | None]]
                       ) -> Initialisation | None:

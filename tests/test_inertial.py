@@ -187,7 +187,7 @@ def test_tracks_that_drift_count_for_less_against_the_imu():
     """Tracks whose pixels drift (0.3 px a window at random, each along its own track): with each
     observation counted at 1 px in the adjustments with the IMU, the many correlated track errors
     outweigh the IMU, and the accelerometer bias bends to them; at the default 12 px
-    (``visual_pixel_sigma``) the bias is nearer the simulated one (0.005 against 0.05 m/s^2), the
+    (``visual_pixel_sigma``) the bias is nearer the simulated one (0.009 against 0.03 m/s^2), the
     trajectory no worse and the scale within 1 %."""
     samples = motion.imu(7.2, bias=BIAS, noise=ImuNoise())
     out = {}
