@@ -385,19 +385,13 @@ def profile_minimum(cost: Callable[[float], float], x0: float, step: float, max_
     until the lowest value has a neighbour on each side, then the vertex and curvature of the
     parabola through the three (``sigma = 1 / sqrt(f'')``). None when the lowest is not bracketed
     within ``max_evals`` evaluations or the three are not convex."""
-    f: dict[int, float] = {}
-
-    def at(i: int) -> float:
-        if i not in f:
-            f[i] = cost(x0 + i * step)
-        return f[i]
-
-    at(-1), at(0), at(1)
+    f = {i: cost(x0 + i * step) for i in (-1, 0, 1)}
     while len(f) < max_evals:
         i = min(f, key=f.get)
         if min(f) < i < max(f):
             break
-        at(i - 1 if i == min(f) else i + 1)
+        i = i - 1 if i == min(f) else i + 1
+        f[i] = cost(x0 + i * step)
     i = min(f, key=f.get)
     if not min(f) < i < max(f):
         return None
@@ -452,6 +446,8 @@ class InertialTerms:
     bias: dict[int, np.ndarray]
     fixed: set[int]
     first_bias_sigma: tuple[float, float] | None = None  # a prior on the first keyframe's bias (initialisation)
+    preintegrated: dict[tuple[int, int], gtsam.PreintegratedCombinedMeasurements] | None = None
+    # (a, b) -> the pair's preintegration, shared by terms with the same times and biases (the scale search's)
 
     def add_to(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, X) -> None:
         """Velocity and bias variables, IMU factors between consecutive keyframes, priors."""
@@ -471,7 +467,11 @@ class InertialTerms:
         for a, b in zip(self.ids[:-1], self.ids[1:]):
             t0, t1 = self.times[a], self.times[b]
             if self.inertial.covers(t0, t1):
-                pim = self.inertial.preintegrate(t0, t1, self.bias[a])
+                pim = None if self.preintegrated is None else self.preintegrated.get((a, b))
+                if pim is None:
+                    pim = self.inertial.preintegrate(t0, t1, self.bias[a])
+                    if self.preintegrated is not None:
+                        self.preintegrated[(a, b)] = pim
                 graph.add(gtsam.CombinedImuFactor(X(a), V(a), X(b), V(b), B(a), B(b), pim))
             else:  # a gap in the IMU: the bias walks, the velocity is free
                 n = c.noise

@@ -459,16 +459,15 @@ class Odometry:
         if init.scale_sigma <= ic.max_scale_error:
             return init
         t = frames[-1][0]
-        start, after, failed = self._search_wait if self._search_wait[0] == self._map_start else (self._map_start, t, 0)
-        found = None
+        _, after, failed = self._search_wait if self._search_wait[0] == self._map_start else (self._map_start, t, 0)
         if init.scale_sigma <= ic.search_from_error and t >= after:
             found = self._search_scale(init, frames)
-            if found is None or found.scale_sigma > ic.search_scale_error:
-                found = None
-                failed += 1  # the n-th search of this map that could not tell: the next waits n times search_backoff_s
-                after = t + failed * ic.search_backoff_s
-        self._search_wait = (start, after, failed)
-        return found
+            if found is not None and found.scale_sigma <= ic.search_scale_error:
+                return found
+            failed += 1  # the n-th search of this map that could not tell: the next waits n times search_backoff_s
+            after = t + failed * ic.search_backoff_s
+        self._search_wait = (self._map_start, after, failed)
+        return None
 
     def _search_scale(self, init: Initialisation, frames: list[tuple[float, np.ndarray, int | None]]
                       ) -> Initialisation | None:
@@ -494,15 +493,18 @@ class Odometry:
         points = {int(j): self.landmarks[int(j)] for j in ids}
         bundle = replace(self.config.bundle, pixel_sigma=ic.search_pixel_sigma, iterations=ic.search_iterations)
         bias = np.concatenate([np.zeros(3), init.bias[3:]])  # the accelerometer's prior: a calibrated IMU's, not the solve's
+        times = {k: self.keyframes[k].t_s for k in chain}
+        preintegrated: dict = {}  # the same samples and biases at every scale: integrated once
         solved: dict[float, Initialisation] = {}
 
         def cost(log_s: float) -> float:
             G = Sim3(init.R, np.zeros(3), float(np.exp(log_s)))
             poses = {k: (G @ Sim3.from_pose(self.keyframes[k].T_wc, 1.0)).T_wc for k in chain}
             pts = {j: G.s * (G.R @ X) for j, X in points.items()}
-            terms = InertialTerms(self.inertial, chain, {k: self.keyframes[k].t_s for k in chain},
+            terms = InertialTerms(self.inertial, chain, times,
                                   {k: init.velocities[index[k]] * (G.s / init.scale) for k in chain},
-                                  {k: bias for k in chain}, set(), (ic.bias_acc_sigma, ic.bias_gyro_sigma))
+                                  {k: bias for k in chain}, set(), (ic.bias_acc_sigma, ic.bias_gyro_sigma),
+                                  preintegrated)
             out = adjust(poses, pts, obs, self.K, {chain[0]}, bundle, scale_anchor=(chain[0], chain[-1]),
                          inertial=terms, fixed_rotation_sigma=ic.gauge_tilt_sigma)
             tilt = out.poses[chain[0]][:3, :3] @ poses[chain[0]][:3, :3].T
