@@ -21,6 +21,11 @@ lands on a second core (torch is held to one thread by ``[model] threads``; BENC
 Outputs are rewritten atomically every ``flush_s`` seconds and at the end; Ctrl-C or SIGTERM
 stops the run after the current window and still writes every file for what was processed.
 
+The realtime factor is the stream's seconds over the wall seconds it took to process its
+windows: whether the run keeps up with a live camera. The work after the last window (its
+keyframe's pointmap, the final refinement, the output files) waits for no input and is
+reported beside it (``finish_s``).
+
 While a run lasts, numpy's BLAS is held to one thread: the mapping side only does small linear
 algebra (3x3 SVDs, few-thousand-point fits), and OpenBLAS worker threads that busy-wait between
 calls take the cores from torch's threads (measured: 113 -> 59 ms per tracked window, 2 cores).
@@ -171,6 +176,7 @@ class Runner:
         self._depth_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._t_first: float | None = None
         self._wall0 = 0.0
+        self._processed_s: float | None = None  # wall seconds to the last window's pose (once the stream ended)
         if publisher is not None:
             publisher.serve(map_provider=self._map_snapshot, trajectory_provider=self._trajectory_rows)
 
@@ -226,6 +232,7 @@ class Runner:
             self.interrupted = True
             raise
         finally:
+            self._processed_s = time.perf_counter() - self._wall0
             with interrupts.deferred():  # a second Ctrl-C exits once the files and the final status are out
                 blas.restore_original_limits()
                 self.stop.set()
@@ -331,7 +338,8 @@ class Runner:
         """What the status heartbeat and the summary report; the latency and compute percentiles
         over the last ``recent`` windows (the heartbeat's, so that its cost does not grow with
         the run) or all of them."""
-        wall = time.perf_counter() - self._wall0
+        total = time.perf_counter() - self._wall0
+        wall = total if self._processed_s is None else self._processed_s
         lat = np.array(self.latency_ms[-recent:] if recent else self.latency_ms) if self.latency_ms else np.zeros(1)
         comp = np.array(self.compute_ms[-recent:] if recent else self.compute_ms) if self.compute_ms else np.zeros(1)
         return {
@@ -343,6 +351,7 @@ class Runner:
             "stream_s": float(self.stream_s),
             "wall_s": float(wall),
             "realtime_factor": float(self.stream_s / wall) if wall > 0 else 0.0,
+            "finish_s": float(total - wall),
             "latency_ms_p50": float(np.percentile(lat, 50)),
             "latency_ms_p95": float(np.percentile(lat, 95)),
             "compute_ms_p50": float(np.percentile(comp, 50)),

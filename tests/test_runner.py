@@ -37,7 +37,8 @@ from event3r_stream.training.checkpoint import save_checkpoint
 from zenoh_loopback import free_endpoint, wait_until
 
 pytestmark = pytest.mark.slow
-SUMMARY_FIELDS = {"events", "windows", "keyframes", "dropped_windows", "stream_s", "wall_s", "realtime_factor"}
+SUMMARY_FIELDS = {"events", "windows", "keyframes", "dropped_windows", "stream_s", "wall_s", "realtime_factor",
+                  "finish_s"}
 
 
 def port_open(endpoint: str) -> bool:
@@ -74,6 +75,7 @@ def test_run_writes_every_output_with_the_contract_fields(sequence, checkpoint, 
     assert summary["windows"] == 15 and summary["dropped_windows"] == 0 and not summary["interrupted"]
     assert summary["skipped_windows"] == 1
     assert summary["realtime_factor"] == pytest.approx(summary["stream_s"] / summary["wall_s"], rel=1e-6)
+    assert summary["finish_s"] > 0  # the last keyframe, the final refinement and the files, after the stream
     rows = outputs.read_trajectory(out / "trajectory.tum")
     assert len(rows) == summary["windows"]
     np.testing.assert_allclose(rows[:, 0], 0.025 + 0.05 * np.arange(15), atol=1e-6)  # centre-bin times

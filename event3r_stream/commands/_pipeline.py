@@ -165,5 +165,6 @@ def print_summary(counts: dict[str, Any], runner: Runner, out: Path) -> None:
     print(f"{c['windows']} windows ({c['dropped_windows']} dropped, {runner.windower.stats.skipped} skipped), "
           f"{c['keyframes']} keyframes, {c['map_points']} map points, {c['events']} events")
     print(f"{c['stream_s']:.2f} s of events in {c['wall_s']:.2f} s: realtime factor {c['realtime_factor']:.2f}, "
-          f"latency p50 {c['latency_ms_p50']:.1f} ms, p95 {c['latency_ms_p95']:.1f} ms")
+          f"latency p50 {c['latency_ms_p50']:.1f} ms, p95 {c['latency_ms_p95']:.1f} ms; "
+          f"then {c['finish_s']:.2f} s to finish the map and write the outputs")
     print(f"outputs in {out}/ (trajectory.tum, keyframes.h5, map.ply, summary.json)")
