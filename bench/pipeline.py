@@ -9,7 +9,8 @@
    stops growing; RSS is sampled every simulated minute (floor: flat once the map stops growing).
 
    The realtime factor of the configured front end (geometric + Event3R by default; with the
-   recording's IMU when it has one, and without) is printed next to the network-only loop's on
+   recording's IMU when it has one, then with it and one KLT step a window (``[frontend]
+   substeps = 1``: no sub-frames), and without it) is printed next to the network-only loop's on
    the same recording, all measured in this run.
 
     .venv/bin/python bench/pipeline.py [--minutes 10] [--threads N] [--checkpoint PATH] [--sequence FILE.h5]
@@ -81,20 +82,23 @@ def plain_loop_ms(cfg: dict, predictor, rec, out: Path) -> float:
 
 
 def front_end_ratio(cfg: dict, predictor, path: Path, out: Path) -> None:
-    """Realtime factor of the configured front end (with the recording's IMU when it has one, and
-    without) and of the network-only loop on the same recording, one after the other in this run."""
+    """Realtime factor of the configured front end (with the recording's IMU when it has one, with
+    it and one KLT step a window, and without it) and of the network-only loop on the same
+    recording, one after the other in this run."""
     factors = {}
     with open_recording(path) as rec:
         mode = cfg.get("frontend", {}).get("mode", "both")
         imu = recording_imu(rec)
-        runs = [(mode, mode, None), ("network only", "network", None)]
+        runs = [(mode, mode, None, {}), ("network only", "network", None, {})]
         if imu is not None:
-            runs.insert(0, (f"{mode} + IMU", mode, imu))
-        for name, m, feed in runs:
-            mode_cfg = {**cfg, "frontend": {**cfg.get("frontend", {}), "mode": m}}
+            runs.insert(0, (f"{mode} + IMU", mode, imu, {}))
+            runs.insert(1, (f"{mode} + IMU, one KLT step", mode, imu, {"substeps": 1}))  # no sub-frames
+        for name, m, feed, extra in runs:
+            mode_cfg = {**cfg, "frontend": {**cfg.get("frontend", {}), "mode": m, **extra}}
             t0 = (rec.time_range()[0] // 50_000) * 50_000
-            runner = build_runner(mode_cfg, rec.camera, out / f"{path.stem}_{m}{'_imu' if feed else ''}", live=False,
-                                  predictor=predictor, origin_us=t0, imu=feed)
+            tag = f"{path.stem}_{m}{'_imu' if feed else ''}{'_one_step' if extra else ''}"
+            runner = build_runner(mode_cfg, rec.camera, out / tag, live=False, predictor=predictor, origin_us=t0,
+                                  imu=feed)
             factors[name] = runner.run(rec.chunks(t0), rec.time_range()[1] + 1)["realtime_factor"]
     ref = factors["network only"]
     print(f"  {path.stem}: realtime factor (floor 1.0), same run: "

@@ -37,7 +37,7 @@ import numpy as np
 
 from .camera import GridFit
 from .config import build, check_keys, subtable
-from .frontend.geometric import GeometricConfig, GeometricSource
+from .frontend.geometric import GeometricConfig, GeometricSource, WindowFrames
 from .frontend.network import NetworkSource
 from .frontend.weights import SourceWeights, WeightsConfig
 from .imu import ImuSamples
@@ -95,7 +95,7 @@ class Prepared:
     windows that become keyframes (:meth:`FusedReconstruction._densify`), a fifth of them or
     fewer: encoding every window ahead cost a core's time for encodings that were thrown away."""
 
-    frame: np.ndarray
+    frame: WindowFrames  # the event frame (and its sub-frames while the tracks die fast)
     imu: ImuSamples | None = None  # the IMU samples that came with the window
 
 
@@ -161,7 +161,7 @@ class FusedReconstruction:
         """The window's frame: keyframe-independent, so the runner's encoder thread makes it for
         the next window while ``step`` runs. ``imu``: the samples since the last window's, to its
         end (they turn a compensated frame; ``step`` hands them to the odometry)."""
-        return Prepared(self.geo.frame(window, imu), imu)
+        return Prepared(self.geo.prepare(window, imu), imu)
 
     def step(self, vox: np.ndarray, t_s: float, index: int, encoded: Prepared) -> WindowPose:
         """Process one window (``encoded``: its :meth:`encode`) at its centre-bin time ``t_s``."""

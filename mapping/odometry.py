@@ -272,6 +272,7 @@ class Odometry:
         self.vi: dict | None = None  # the visual-inertial initialisation's figures, once made
         self._map_start = 0  # first keyframe of the current map (since the last LOST)
         self._vi_try: tuple[int, float | None] = (-1, None)  # the last initialisation try: (map, its scale)
+        self._reloc_try: tuple[float, np.ndarray] | None = None  # the last window placed in an earlier map: (t, T_wc)
         self._search_wait: tuple[int, float, int] = (-1, 0.0, 0)  # (map, no scale search before this time, failed ones)
         self._tracked: list[tuple[float, np.ndarray]] = []  # the current map's tracked windows (initialisation)
         self._propagation: tuple[int, float, gtsam.PreintegratedCombinedMeasurements] | None = None
@@ -860,14 +861,29 @@ class Odometry:
         keyframe tracks that its tracks ``ids`` (at ``uv``) matched (``matches``, best first; a
         track or landmark matched twice keeps its first match). Accepted, the window becomes a
         keyframe and its matched tracks take the landmarks' ids (``renamed``, for the tracker to
-        follow); None when the matches do not hold."""
+        follow), once the window before was placed alike (:meth:`_placed_alike`); None until then,
+        or when the matches do not hold."""
         ids = np.asarray(ids, dtype=np.int64)
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         placed = self._place(ids, uv, matches, config, lambda j: self.landmarks.get(j, self.retired.get(j)))
         if placed is None:
             return None
         T_wc, rows, lm = placed
+        last, self._reloc_try = self._reloc_try, (t_s, T_wc)
+        if last is None or last[0] != self._t or not self._placed_alike(last[1], T_wc, t_s - last[0], config):
+            return None  # taken once the next window is placed alike
         return self._relocalised(t_s, ids, uv, rows, lm, T_wc, matches[0].keyframe)
+
+    def _placed_alike(self, T_a: np.ndarray, T_b: np.ndarray, dt: float, config: PlacesConfig) -> bool:
+        """Whether two windows ``dt`` apart were placed alike: within ``merge_agreement`` of the
+        scene depth (plus what the last velocity covers in ``dt``) and ``merge_agreement`` radians.
+        A corridor or a repeated texture places one window wrongly, rarely two alike."""
+        _, _, X = self.keyframe_landmarks(self._current)
+        depth = float(np.median(X[:, 2])) if len(X) else self._unit_depth
+        speed = 0.0 if self._carry is None else float(np.linalg.norm(self._carry[2]))
+        turn = float(np.linalg.norm(so3_log(T_a[:3, :3].T @ T_b[:3, :3])))
+        a = config.merge_agreement
+        return bool(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]) < a * depth + speed * dt and turn < a)
 
     @property
     def merging(self) -> bool:

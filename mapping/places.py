@@ -37,7 +37,7 @@ class PlacesConfig:
     min_inlier_share: float = 0.5  # ... and their share of the matched landmarks
     pnp_px: float = 3.0  # PnP RANSAC threshold (pixels)
     merge_agreement: float = 0.1  # a young map is merged once two of its keyframes place it alike (share of depth,
-    # log scale, radians)
+    # log scale, radians); a window is relocalised once it and the one before are placed alike
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,9 @@ feature keeps the id it was detected with for as long as it is tracked, so that 
 * **Re-detection** (Shi-Tomasi corners) when the live tracks fall under ``redetect_fraction``
   of ``max_features``, only in cells with room and away from live features.
 * ``drop(ids)`` removes tracks found wrong by the geometry (RANSAC outliers).
+* **Sub-frames**: ``follow(frame)`` carries the tracks through an intermediate frame (no
+  re-detection), so that a fast motion is followed in steps KLT can take; ``snapshot()`` /
+  ``restore()`` let a window be tracked two ways and the better kept.
 
 No frame is kept beyond the last one: the tracker's memory does not grow with the run.
 """
@@ -64,7 +67,8 @@ class FeatureTracker:
         self._ids = np.zeros(0, np.int64)
         self._pts = np.zeros((0, 2), np.float32)
         self._next_id = 0
-        self.stats = {"frames": 0, "detected": 0, "lost_klt": 0, "lost_fb": 0, "dropped": 0}
+        self.stats = {"frames": 0, "followed": 0, "stepped": 0, "detected": 0, "lost_klt": 0, "lost_fb": 0,
+                      "dropped": 0}  # followed: intermediate frames; stepped: windows whose sub-frames were kept
 
     def reset(self) -> None:
         """Forget every track (the next frame starts afresh)."""
@@ -90,6 +94,22 @@ class FeatureTracker:
         self._prev = frame
         return Tracks(self._ids.copy(), self._pts.copy(), new)
 
+    def follow(self, frame: np.ndarray) -> None:
+        """Follow the live tracks into an intermediate ``frame`` (uint8), without re-detecting."""
+        frame = np.ascontiguousarray(frame, dtype=np.uint8)
+        if self._prev is not None and len(self._ids):
+            self._follow(frame)
+        self._prev = frame
+        self.stats["followed"] += 1
+
+    def snapshot(self) -> tuple:
+        """The tracker's state (tracks, last frame, next id), for :meth:`restore`."""
+        return self._ids.copy(), self._pts.copy(), self._prev, self._next_id
+
+    def restore(self, state: tuple) -> None:
+        """Back to a :meth:`snapshot` (to track a frame two ways and keep the better)."""
+        self._ids, self._pts, self._prev, self._next_id = state
+
     def drop(self, ids: np.ndarray) -> None:
         """Remove the tracks ``ids`` (e.g. RANSAC outliers); unknown ids are ignored."""
         keep = ~np.isin(self._ids, np.asarray(ids, dtype=np.int64))
@@ -103,17 +123,23 @@ class FeatureTracker:
 
     # --- steps ----------------------------------------------------------------------------
 
-    def _follow(self, frame: np.ndarray) -> None:
+    def _flow(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The live tracks' positions in ``frame`` by KLT from the last frame, which were found
+        both ways inside the image, and which are good (back within ``fb_threshold`` too):
+        ``(p1 (N, 2), found (N,), good (N,))``."""
         p0 = self._pts.reshape(-1, 1, 2)
         p1, ok1, _ = cv2.calcOpticalFlowPyrLK(self._prev, frame, p0, None, **self._lk)
         p0b, ok2, _ = cv2.calcOpticalFlowPyrLK(frame, self._prev, p1, None, **self._lk)
         ok_klt = (ok1.reshape(-1) == 1) & (ok2.reshape(-1) == 1)
         fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
         p1 = p1.reshape(-1, 2)
-        inside = self._inside(p1, frame.shape)
-        good = ok_klt & (fb <= self.config.fb_threshold) & inside
-        self.stats["lost_klt"] += int((~(ok_klt & inside)).sum())
-        self.stats["lost_fb"] += int((ok_klt & inside & ~good).sum())
+        found = ok_klt & self._inside(p1, frame.shape)
+        return p1, found, found & (fb <= self.config.fb_threshold)
+
+    def _follow(self, frame: np.ndarray) -> None:
+        p1, found, good = self._flow(frame)
+        self.stats["lost_klt"] += int((~found).sum())
+        self.stats["lost_fb"] += int((found & ~good).sum())
         self._ids, self._pts = self._ids[good], p1[good].astype(np.float32)
 
     def _inside(self, pts: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:

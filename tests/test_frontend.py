@@ -20,7 +20,8 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 import frontend_scenes as fs
-from event3r_stream.frontend.geometric import GeometricConfig, GeometricSource, Sparse
+from event3r_stream.camera import Camera
+from event3r_stream.frontend.geometric import GeometricConfig, GeometricSource, Sparse, WindowFrames
 from event3r_stream.fused import FusedConfig
 from event3r_stream.frontend.weights import SourceWeights, WeightsConfig
 from event3r_stream.mapping import synthetic
@@ -29,6 +30,7 @@ from event3r_stream.mapping.bundle import Observations, bundle_adjust, reproject
 from event3r_stream.events import Events
 from event3r_stream.mapping.odometry import (HELD, INIT, KEYFRAME, LOST, MERGED, RELOCALISED, ROTATION, TRACKED,
                                              Odometry, OdometryConfig, _bearings, triangulate)
+from event3r_stream.mapping.places import PlaceMatch, PlacesConfig
 from event3r_stream.mapping.sim3 import so3_exp
 from event3r_stream.mapping.tracks import FeatureTracker
 from event3r_stream.windowing import EventWindow
@@ -582,6 +584,84 @@ def test_tracker_on_blank_frames_has_no_tracks_and_drop_removes_ids():
     assert len(tracker.track(src.frame(windows[1]))) > 50  # and it detects afresh afterwards
 
 
+def sliding_texture(width: int = 346, height: int = 260, reach: int = 200, seed: int = 0):
+    """A blurred random texture and its views ``view(shift)``: the camera panned by ``shift``
+    pixels to the left, so that every point moves ``shift`` pixels to the right."""
+    rng = np.random.default_rng(seed)
+    big = cv2.GaussianBlur((rng.random((height, width + reach)) * 255).astype(np.uint8), (0, 0), 1.5)
+    big = cv2.normalize(big, None, 0, 255, cv2.NORM_MINMAX)
+    return lambda shift: np.ascontiguousarray(big[:, reach - int(shift):reach - int(shift) + width])
+
+
+def kept_right(start, tracks, shift: float, tol: float = 0.5) -> tuple[int, int]:
+    """Of the tracks ``start`` whose point stays in view after ``shift``, how many ``tracks`` still
+    hold, and how many of those are within ``tol`` pixels of where the point went."""
+    pos = dict(zip(tracks.ids.tolist(), tracks.pts))
+    in_view = [(j, p) for j, p in zip(start.ids.tolist(), start.pts) if p[0] + shift < 340]
+    kept = [(j, p) for j, p in in_view if j in pos]
+    right = [j for j, p in kept if np.linalg.norm(pos[j] - p - [shift, 0]) < tol]
+    return len(kept), len(right)
+
+
+def test_a_fast_motion_lost_in_one_step_is_followed_through_sub_frames():
+    """A 60 px motion between two frames is more than KLT takes in one step (almost every track
+    is lost, and the few that pass the forward-backward check are on the wrong texture);
+    followed through three frames in between (15 px a step) every track in view is kept, where
+    the texture went (within 0.5 px)."""
+    view = sliding_texture()
+    one = FeatureTracker()
+    start = one.track(view(0))
+    kept, right = kept_right(start, one.track(view(60)), 60)
+    assert right <= 0.05 * len(start), (kept, right)
+    steps = FeatureTracker()
+    start = steps.track(view(0))
+    for shift in (15, 30, 45):
+        steps.follow(view(shift))
+    kept, right = kept_right(start, steps.track(view(60)), 60)
+    in_view = int(np.sum(start.pts[:, 0] + 60 < 340))
+    assert right >= 0.95 * in_view and steps.stats["followed"] == 3, (right, in_view)
+
+
+def test_the_source_tracks_through_sub_frames_only_while_one_step_loses_the_tracks():
+    """``GeometricSource.observe`` on windows whose frames come with sub-frames: a camera whose
+    texture moves 60 px a window loses its tracks in one step, so from the next window on they
+    are followed through the sub-frames and stay on the texture; one that moves 3 px a window
+    keeps them in one step and keeps none of the sub-frames' (tried once, on the second window,
+    with no tracks before it to judge by). ``prepare`` makes sub-frames only
+    while the tracks die fast, as many as the window's events fill (0.4 events per pixel each,
+    4 at most)."""
+    view = sliding_texture(reach=900)
+    cam = Camera.pinhole(250.0, 250.0, 172.5, 129.5, 346, 260)
+    for speed, used in ((60, True), (3, False)):
+        src = GeometricSource(cam)
+        start = None
+        for k in range(6):
+            shift = speed * (k + 1)
+            subs = np.stack([view(shift - speed + speed * j / 4) for j in range(1, 5)])
+            src.observe(0.05 * k, WindowFrames(view(shift), subs))
+            if k == 1:
+                start = src.tracker.tracks()
+        assert (src.tracker.stats["stepped"] > 0) == used, src.tracker.stats
+        if used:
+            kept, right = kept_right(start, src.tracker.tracks(), 4 * speed, tol=1.0)
+            assert right >= 0.8 * kept > 0, (kept, right)
+    rng = np.random.default_rng(1)
+    for per_pixel, n in ((2.0, 4), (1.0, 2), (0.5, None)):
+        m = int(per_pixel * cam.width * cam.height)
+        t = np.sort(rng.integers(0, 50_000, m))
+        ev = Events.from_arrays(rng.integers(0, cam.width, m), rng.integers(0, cam.height, m), t, np.ones(m),
+                                cam.width, cam.height)
+        src = GeometricSource(cam)
+        src.prepare(EventWindow(ev, 0, 50_000, 0))  # the previous window
+        later = EventWindow(Events(ev.x, ev.y, ev.t + 50_000, ev.p, ev.width, ev.height), 50_000, 50_000, 1)
+        assert src.prepare(later).steps is None  # the tracks are not known to die: one frame
+        src.observe(0.0, view(0))
+        src.observe(0.05, view(60))  # they die in one step
+        steps = src.prepare(EventWindow(Events(ev.x, ev.y, ev.t + 100_000, ev.p, ev.width, ev.height), 100_000,
+                                        50_000, 2)).steps
+        assert (steps is None) if n is None else steps.shape == (n, cam.height, cam.width), per_pixel
+
+
 # --- the geometric source on event windows -----------------------------------------------------
 
 
@@ -817,6 +897,34 @@ def test_a_jump_back_to_a_seen_view_is_relocalised_into_the_same_map(relocalise)
     old_ids = set(np.concatenate([odo.keyframes[k].ids for k in odo.keyframes if odo.keyframes[k].t_s < n * DT]).tolist())
     assert len(set(results[back].renamed[1].tolist()) & old_ids) == len(results[back].renamed[1]) >= 15
     assert all(r.status in MOVING for r in results[back:]), [r.status for r in results[back:]]
+
+
+def test_a_relocalisation_is_taken_once_two_windows_in_a_row_place_the_camera_alike():
+    """After a loss, windows whose tracks matched landmarks of the map (``PlaceMatch``): the first
+    placement is not taken alone; a second window placed 0.6 m away (a corridor's repeated texture
+    matched wrongly) is not taken either; the third, placed where the second was, is (a keyframe
+    whose tracks take the landmarks' ids), at that pose."""
+    X = fs.cloud(400, seed=3)
+    T = fs.smooth_trajectory(N, span=1.0)
+    _, odo = run_odometry(T, X, 3)
+    landmarks = dict(odo.landmarks)
+    t = DT * N
+    far = T[5].copy()
+    far[:3, 3] += [0.6, 0.0, 0.0]
+    for k, (T_w, taken) in enumerate(((T[5], False), (far, False), (far, True))):
+        lm = np.array(sorted(landmarks))
+        z, uv = fs.project(T_w, np.stack([landmarks[j] for j in lm]), K)
+        vis = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        lm, uv = lm[vis], uv[vis]
+        ids = 100_000 + 1000 * k + np.arange(len(lm))  # tracks of their own, matched to the landmarks
+        match = PlaceMatch(0, 1.0, np.arange(len(lm)), lm)
+        result = odo.relocalise(t + DT * k, ids, uv, [match], PlacesConfig())
+        assert (result is not None) == taken, k
+        if result is None:
+            assert odo.step(t + DT * k, ids, uv).status in (LOST, ROTATION, INIT)
+    assert result.status == KEYFRAME and odo.counts[RELOCALISED] == 1
+    assert np.linalg.norm(result.T_wc[:3, 3] - far[:3, 3]) < 0.01
+    assert set(result.renamed[1].tolist()) <= set(landmarks)
 
 
 def test_a_new_map_that_comes_back_to_an_old_one_is_moved_into_it():

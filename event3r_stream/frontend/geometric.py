@@ -7,7 +7,12 @@ events smear less). On a very sparse stream (:class:`Sparse`) each frame takes t
 the previous window's events too (``borrow_share``): its tracks live long enough for a slow
 camera to build parallax, though two frames that share events make KLT find only part of the
 motion, so denser streams do not (with an IMU, such frames are turned by the gyro to the
-window's centre time: ``sparse_imu_frame_kind``);
+window's centre time: ``sparse_imu_frame_kind``). While the tracks die fast (one step from the
+last window's frame keeps fewer than ``substep_below`` of them: a fast camera, whose flow and
+change of scale KLT cannot take in one step) and the window holds the events, :meth:`prepare`
+also makes up to ``substeps`` sub-frames stepping from the last window's centre to this one's,
+each of its own share of the events (``substep_events`` per pixel at least), and the tracker
+tries them beside the one step (:meth:`GeometricSource._track`);
 :meth:`GeometricSource.observe` tracks corners into it and runs the odometry. Between two
 keyframes the source states a relative pose with its noise (:meth:`factor`), and for each
 keyframe the landmarks it saw (:meth:`landmarks`).
@@ -29,10 +34,25 @@ from ..mapping.inertial import Inertial, InertialConfig
 from ..mapping.odometry import Odometry, OdometryConfig, OdometryResult
 from ..mapping.places import Places, PlacesConfig
 from ..mapping.sim3 import Sim3
-from ..mapping.tracks import FeatureTracker, TrackerConfig
+from ..mapping.tracks import FeatureTracker, TrackerConfig, Tracks
 from ..windowing import EventWindow
 
 NAME = "geometric"
+
+
+def _kept(before: np.ndarray, tracks: Tracks) -> float:
+    """The share of the track ids ``before`` that ``tracks`` still hold (NaN without any before)."""
+    return float(np.isin(before, tracks.ids).mean()) if len(before) else float("nan")
+
+
+def _apart(before: np.ndarray, a: Tracks, b: Tracks) -> float:
+    """The median distance (pixels) between where ``a`` and ``b`` put the track ids ``before``
+    that both kept (0 when they share fewer than 10)."""
+    common, ia, ib = np.intersect1d(a.ids, b.ids, return_indices=True)
+    old = np.isin(common, before)
+    if old.sum() < 10:
+        return 0.0
+    return float(np.median(np.linalg.norm(a.pts[ia[old]] - b.pts[ib[old]], axis=1)))
 
 
 def _extent(uv: np.ndarray) -> np.ndarray:
@@ -50,6 +70,10 @@ class GeometricConfig:
     events_per_pixel: float = 1.0  # the frame holds at most this many events per pixel (nearest the window's centre)
     borrow_below: float = 0.18  # a stream with fewer events per pixel per window (running mean) borrows the previous window's
     borrow_share: float = 0.5  # ... latest events, this share of them
+    substeps: int = 4  # at most this many sub-frames a window when its tracks die fast (1: never)
+    substep_below: float = 0.65  # ... when one step from the last window's frame keeps fewer of its tracks
+    substep_events: float = 0.4  # ... each sub-frame holding at least this many events per pixel
+    substep_disagree_px: float = 2.0  # ... whose tracks are kept where they keep more, or end this far from one step's (median)
     rot_sigma: float = 0.003  # stated noise of a keyframe-to-keyframe rotation (rad)
     trans_sigma: float = 0.02  # ... of its translation, relative to the baseline plus the scene depth / 100
     scale_sigma: float = 0.02  # ... of its log scale (monocular scale drift per keyframe)
@@ -57,6 +81,15 @@ class GeometricConfig:
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     inertial: InertialConfig = field(default_factory=InertialConfig)
     relocalise: PlacesConfig = field(default_factory=PlacesConfig)
+
+
+@dataclass(frozen=True)
+class WindowFrames:
+    """What the encoder thread makes of a window for the tracker: its frame and, while the tracks
+    die fast and the events allow, the sub-frames that step to it from the last window's."""
+
+    frame: np.ndarray  # (H, W) uint8
+    steps: np.ndarray | None = None  # (n, H, W) uint8, the last at the window's centre
 
 
 @dataclass
@@ -104,11 +137,24 @@ class GeometricSource:
         self.places = Places(config.relocalise) if config.relocalise.enabled else None
         self._frames: collections.OrderedDict[float, np.ndarray] = collections.OrderedDict()  # recent, by t_s
         self._placed = -1  # the last keyframe whose place was looked at
-        self._max_events = int(config.events_per_pixel * camera.width * camera.height)
-        self._sparse = Sparse(config.borrow_below, camera.width * camera.height)
+        self._pixels = camera.width * camera.height
+        self._max_events = int(config.events_per_pixel * self._pixels)
+        self._sparse = Sparse(config.borrow_below, self._pixels)
         self._previous: Events | None = None  # the encoder thread's last window
+        self._fast = False  # the tracks die fast: sub-frames where the events allow (set by observe)
 
     # --- per window -----------------------------------------------------------------------
+
+    def prepare(self, window: EventWindow, imu: ImuSamples | None = None) -> WindowFrames:
+        """The window's :meth:`frame` and, while :meth:`observe` finds the tracks dying fast, its
+        sub-frames where the window holds the events (:meth:`_subframes`)."""
+        prev = self._previous
+        frame = self.frame(window, imu)
+        n = min(self.config.substeps, int(len(window.events) / self._pixels / self.config.substep_events))
+        if not self._fast or n < 2 or prev is None or self._sparse.sparse:
+            return WindowFrames(frame)
+        ev = Events.concatenate([prev, window.events]) if len(prev) else window.events
+        return WindowFrames(frame, self._subframes(ev, window, n, self._angular_velocity(imu)))
 
     def frame(self, window: EventWindow, imu: ImuSamples | None = None) -> np.ndarray:
         """The window's event frame (uint8, sensor resolution, undistorted; on a sparse stream
@@ -120,14 +166,31 @@ class GeometricSource:
         if sparse and prev is not None and len(prev):
             ev = Events.concatenate([prev[len(prev) - int(round(self.config.borrow_share * len(prev))):], ev])
         t0, dt = window.t0_us, window.dt_us
-        if len(ev) > self._max_events:  # the events nearest the centre time
-            i = int(np.searchsorted(ev.t, window.t_ref_us))
-            a = min(max(0, i - self._max_events // 2), len(ev) - self._max_events)
-            ev = ev[a:a + self._max_events]
+        ev = self._nearest(ev, window.t_ref_us)
         if len(ev):  # a span centred on the window's reference time, where a compensated frame is turned to
             half = max(window.t_ref_us - min(t0, int(ev.t[0])), max(window.t_end_us, int(ev.t[-1]) + 1) - window.t_ref_us)
             t0, dt = window.t_ref_us - half, 2 * half
         return (self._sparse_frames if sparse else self.frames)(ev, t0, dt, self._angular_velocity(imu))
+
+    def _subframes(self, ev: Events, window: EventWindow, n: int, omega: np.ndarray | None) -> np.ndarray:
+        """``n`` frames centred on the ``n`` times that step from the last window's centre to this
+        one's (the last at this one's), each of the events ``ev`` of its own ``dt / n`` span
+        (at most ``events_per_pixel`` per pixel, nearest its centre)."""
+        step = window.dt_us / n
+        out = []
+        for j in range(n):
+            c = window.t_ref_us - (n - 1 - j) * step
+            a, b = np.searchsorted(ev.t, [c - step / 2, c + step / 2])
+            out.append(self.frames(self._nearest(ev[int(a):int(b)], c), int(c - step / 2), int(step), omega))
+        return np.stack(out)
+
+    def _nearest(self, ev: Events, t_us: float) -> Events:
+        """At most ``events_per_pixel`` per pixel of ``ev`` (time-ordered): those nearest ``t_us``."""
+        if len(ev) <= self._max_events:
+            return ev
+        i = int(np.searchsorted(ev.t, t_us))
+        a = min(max(0, i - self._max_events // 2), len(ev) - self._max_events)
+        return ev[a:a + self._max_events]
 
     def _angular_velocity(self, imu: ImuSamples | None) -> np.ndarray | None:
         """The camera's mean angular velocity over the samples (None without samples or IMU)."""
@@ -137,14 +200,17 @@ class GeometricSource:
         w = imu.gyro.mean(axis=0) - self.odometry.gyro_bias
         return inertial.calibration.T_cam_imu[:3, :3] @ w
 
-    def observe(self, t_s: float, frame: np.ndarray) -> OdometryResult:
+    def observe(self, t_s: float, frame: np.ndarray | WindowFrames) -> OdometryResult:
         """Track the frame and run the odometry: the window's pose in the odometry's world.
 
         A blank frame (a pause: no events) is not tracked, so the tracks and the last frame survive
-        it and tracking picks up against the same map when events come back."""
+        it and tracking picks up against the same map when events come back. With sub-frames the
+        tracks are followed through them (:meth:`_track`)."""
+        frames = frame if isinstance(frame, WindowFrames) else WindowFrames(frame)
+        frame = frames.frame
         if not frame.any():
             return self.odometry.step(t_s, np.zeros(0, np.int64), np.zeros((0, 2)))
-        tracks = self.tracker.track(frame)
+        tracks, frame = self._track(frames)
         result = None
         if self.places is not None and self.odometry.relocalising:
             matches = self.places.match(frame, tracks.pts, self.odometry.has_landmark)
@@ -161,6 +227,36 @@ class GeometricSource:
             self.tracker.drop(result.outliers)
         self._remember_places(t_s, frame)
         return result
+
+    def _track(self, frames: WindowFrames) -> tuple[Tracks, np.ndarray]:
+        """The tracks into the window and the frame they end on. While the tracks die fast (one
+        step keeps fewer than ``substep_below`` of them), the window is tracked two ways from the
+        same state: one step into its frame, and through its sub-frames one after the other. KLT
+        takes a large motion better in small steps, and a step too large for it can still pass
+        the forward-backward check on the wrong texture: the sub-frames' tracks are kept where
+        they keep more of the tracks, or where the two ways put the tracks they share more than
+        ``substep_disagree_px`` apart (median); else the one step's (noisy sub-frames lose more
+        tracks than one step on the denser frame). The next window is tried again while either
+        the one step loses tracks fast or the sub-frames were kept."""
+        tracker, before = self.tracker, self.tracker.tracks().ids
+        steps = frames.steps if self._fast else None
+        start = tracker.snapshot() if steps is not None else None
+        one = tracker.track(frames.frame)  # the one step, as without sub-frames
+        self._fast = not _kept(before, one) >= self.config.substep_below  # (nothing to judge by: tried)
+        if steps is None:
+            return one, frames.frame
+        one_state = tracker.snapshot()
+        tracker.restore(start)
+        for sub in steps[:-1]:
+            if sub.any():
+                tracker.follow(sub)
+        tracks = tracker.track(steps[-1])
+        if _apart(before, one, tracks) > self.config.substep_disagree_px or _kept(before, tracks) > _kept(before, one):
+            self._fast = True
+            tracker.stats["stepped"] += 1
+            return tracks, steps[-1]
+        tracker.restore(one_state)
+        return one, frames.frame
 
     def _merged(self, frame: np.ndarray, n: int) -> OdometryResult | None:
         """The young map moved into an earlier one where its new keyframe ``n`` is recognised there."""
