@@ -11,7 +11,9 @@
    The realtime factor of the configured front end (geometric + Event3R by default; with the
    recording's IMU when it has one, then with it and one KLT step a window (``[frontend]
    substeps = 1``: no sub-frames), and without it) is printed next to the network-only loop's on
-   the same recording, all measured in this run.
+   the same recording, all measured in this run, after a first pass of the recording that is not
+   counted (it pays for the file's pages and the kernels compiled at the recording's size: the
+   run measured first was 10-40 % slower than the same code run second).
 
     .venv/bin/python bench/pipeline.py [--minutes 10] [--threads N] [--checkpoint PATH] [--sequence FILE.h5]
 """
@@ -93,13 +95,16 @@ def front_end_ratio(cfg: dict, predictor, path: Path, out: Path) -> None:
         if imu is not None:
             runs.insert(0, (f"{mode} + IMU", mode, imu, {}))
             runs.insert(1, (f"{mode} + IMU, one KLT step", mode, imu, {"substeps": 1}))  # no sub-frames
-        for name, m, feed, extra in runs:
+        for i, (name, m, feed, extra) in enumerate([runs[0], *runs]):  # the first pass warms up (not counted):
+            # the first run of a recording pays for its file pages and kernels compiled at its sensor size
             mode_cfg = {**cfg, "frontend": {**cfg.get("frontend", {}), "mode": m, **extra}}
             t0 = (rec.time_range()[0] // 50_000) * 50_000
             tag = f"{path.stem}_{m}{'_imu' if feed else ''}{'_one_step' if extra else ''}"
             runner = build_runner(mode_cfg, rec.camera, out / tag, live=False, predictor=predictor, origin_us=t0,
                                   imu=feed)
-            factors[name] = runner.run(rec.chunks(t0), rec.time_range()[1] + 1)["realtime_factor"]
+            rtf = runner.run(rec.chunks(t0), rec.time_range()[1] + 1)["realtime_factor"]
+            if i:
+                factors[name] = rtf
     ref = factors["network only"]
     print(f"  {path.stem}: realtime factor (floor 1.0), same run: "
           + ", ".join(f"{name} {rtf:.2f} ({rtf / ref:.2f}x)" for name, rtf in factors.items()))
