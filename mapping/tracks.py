@@ -68,7 +68,8 @@ class FeatureTracker:
         self._pts = np.zeros((0, 2), np.float32)
         self._next_id = 0
         self.stats = {"frames": 0, "followed": 0, "stepped": 0, "detected": 0, "lost_klt": 0, "lost_fb": 0,
-                      "dropped": 0}  # followed: intermediate frames; stepped: windows whose sub-frames were kept
+                      "dropped": 0}  # frames: track() calls (a window tracked two ways counts twice);
+        # followed: intermediate frames; stepped: windows whose sub-frames were kept
 
     def reset(self) -> None:
         """Forget every track (the next frame starts afresh)."""
@@ -123,23 +124,17 @@ class FeatureTracker:
 
     # --- steps ----------------------------------------------------------------------------
 
-    def _flow(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The live tracks' positions in ``frame`` by KLT from the last frame, which were found
-        both ways inside the image, and which are good (back within ``fb_threshold`` too):
-        ``(p1 (N, 2), found (N,), good (N,))``."""
+    def _follow(self, frame: np.ndarray) -> None:
         p0 = self._pts.reshape(-1, 1, 2)
         p1, ok1, _ = cv2.calcOpticalFlowPyrLK(self._prev, frame, p0, None, **self._lk)
         p0b, ok2, _ = cv2.calcOpticalFlowPyrLK(frame, self._prev, p1, None, **self._lk)
         ok_klt = (ok1.reshape(-1) == 1) & (ok2.reshape(-1) == 1)
         fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
         p1 = p1.reshape(-1, 2)
-        found = ok_klt & self._inside(p1, frame.shape)
-        return p1, found, found & (fb <= self.config.fb_threshold)
-
-    def _follow(self, frame: np.ndarray) -> None:
-        p1, found, good = self._flow(frame)
-        self.stats["lost_klt"] += int((~found).sum())
-        self.stats["lost_fb"] += int((found & ~good).sum())
+        inside = self._inside(p1, frame.shape)
+        good = ok_klt & (fb <= self.config.fb_threshold) & inside
+        self.stats["lost_klt"] += int((~(ok_klt & inside)).sum())
+        self.stats["lost_fb"] += int((ok_klt & inside & ~good).sum())
         self._ids, self._pts = self._ids[good], p1[good].astype(np.float32)
 
     def _inside(self, pts: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
