@@ -627,9 +627,8 @@ def test_the_source_tracks_through_sub_frames_only_while_one_step_loses_the_trac
     texture moves 60 px a window loses its tracks in one step, so from the next window on they
     are followed through the sub-frames and stay on the texture; one that moves 3 px a window
     keeps them in one step and keeps none of the sub-frames' (tried once, on the second window,
-    with no tracks before it to judge by). ``prepare`` makes sub-frames only
-    while the tracks die fast, as many as the window's events fill (0.4 events per pixel each,
-    4 at most)."""
+    with no tracks before it to judge by). ``prepare`` makes as many sub-frames as the window's
+    events fill (0.4 events per pixel each, 4 at most), from the second window on."""
     view = sliding_texture(reach=900)
     cam = Camera.pinhole(250.0, 250.0, 172.5, 129.5, 346, 260)
     for speed, used in ((60, True), (3, False)):
@@ -652,13 +651,9 @@ def test_the_source_tracks_through_sub_frames_only_while_one_step_loses_the_trac
         ev = Events.from_arrays(rng.integers(0, cam.width, m), rng.integers(0, cam.height, m), t, np.ones(m),
                                 cam.width, cam.height)
         src = GeometricSource(cam)
-        src.prepare(EventWindow(ev, 0, 50_000, 0))  # the previous window
+        assert src.prepare(EventWindow(ev, 0, 50_000, 0)).steps is None  # no window before to step from
         later = EventWindow(Events(ev.x, ev.y, ev.t + 50_000, ev.p, ev.width, ev.height), 50_000, 50_000, 1)
-        assert src.prepare(later).steps is None  # the tracks are not known to die: one frame
-        src.observe(0.0, view(0))
-        src.observe(0.05, view(60))  # they die in one step
-        steps = src.prepare(EventWindow(Events(ev.x, ev.y, ev.t + 100_000, ev.p, ev.width, ev.height), 100_000,
-                                        50_000, 2)).steps
+        steps = src.prepare(later).steps
         assert (steps is None) if n is None else steps.shape == (n, cam.height, cam.width), per_pixel
 
 

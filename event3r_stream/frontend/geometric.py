@@ -9,10 +9,10 @@ camera to build parallax, though two frames that share events make KLT find only
 motion, so denser streams do not (with an IMU, such frames are turned by the gyro to the
 window's centre time: ``sparse_imu_frame_kind``). While the tracks die fast (one step from the
 last window's frame keeps fewer than ``substep_below`` of them: a fast camera, whose flow and
-change of scale KLT cannot take in one step) and the window holds the events, :meth:`prepare`
-also makes up to ``substeps`` sub-frames stepping from the last window's centre to this one's,
-each of its own share of the events (``substep_events`` per pixel at least), and the tracker
-tries them beside the one step (:meth:`GeometricSource._track`);
+change of scale KLT cannot take in one step), the tracker tries, beside the one step, up to
+``substeps`` sub-frames stepping from the last window's centre to this one's, each of its own
+share of the events, which :meth:`prepare` makes wherever the window holds at least
+``substep_events`` per pixel for each (:meth:`GeometricSource._track`);
 :meth:`GeometricSource.observe` tracks corners into it and runs the odometry. Between two
 keyframes the source states a relative pose with its noise (:meth:`factor`), and for each
 keyframe the landmarks it saw (:meth:`landmarks`).
@@ -141,17 +141,19 @@ class GeometricSource:
         self._max_events = int(config.events_per_pixel * self._pixels)
         self._sparse = Sparse(config.borrow_below, self._pixels)
         self._previous: Events | None = None  # the encoder thread's last window
-        self._fast = False  # the tracks die fast: sub-frames where the events allow (set by observe)
+        self._fast = False  # the tracks die fast: the next window's sub-frames are tried (observe)
 
     # --- per window -----------------------------------------------------------------------
 
     def prepare(self, window: EventWindow, imu: ImuSamples | None = None) -> WindowFrames:
-        """The window's :meth:`frame` and, while :meth:`observe` finds the tracks dying fast, its
-        sub-frames where the window holds the events (:meth:`_subframes`)."""
+        """The window's :meth:`frame` and, where the window holds the events, its sub-frames
+        (:meth:`_subframes`), which :meth:`observe` tries while the tracks die fast. They are made
+        whatever the tracks did: a choice made here, a window or two ahead of the tracker on
+        another thread, would depend on the threads' timing."""
         prev = self._previous
         frame = self.frame(window, imu)
         n = min(self.config.substeps, int(len(window.events) / self._pixels / self.config.substep_events))
-        if not self._fast or n < 2 or prev is None or self._sparse.sparse:
+        if n < 2 or prev is None or self._sparse.sparse:
             return WindowFrames(frame)
         ev = Events.concatenate([prev, window.events]) if len(prev) else window.events
         return WindowFrames(frame, self._subframes(ev, window, n, self._angular_velocity(imu)))
