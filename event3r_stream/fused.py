@@ -43,7 +43,7 @@ from .frontend.weights import SourceWeights, WeightsConfig
 from .imu import ImuSamples
 from .mapping import densify
 from .mapping.fusion import FusionConfig, FusionMap
-from .mapping.odometry import HELD, KEYFRAME as ODO_KEYFRAME, LOST
+from .mapping.odometry import HELD, KEYFRAME as ODO_KEYFRAME, LOST, TRACKED as ODO_TRACKED
 from .mapping.posegraph import PoseGraph
 from .mapping.sim3 import Sim3
 from .pipeline import KEYFRAME, PREDICTED, RESET, TRACKED, WindowPose
@@ -154,6 +154,7 @@ class FusedReconstruction:
         self._pending: tuple[int, Future] | None = None  # the keyframe being densified
         self._unanchored: list[tuple[int, float, np.ndarray | None]] = []  # windows before the first keyframes:
         # (index, t_s, T_wc by rotation; None when held: no events, no motion)
+        self._placeable: dict[float, int] = {}  # t_s -> index of tracked windows the odometry may place again
 
     # --- the loop ------------------------------------------------------------------------
 
@@ -193,6 +194,9 @@ class FusedReconstruction:
                 self.counts["rotation_only"] += 1
         self.counts[status] += 1
         revised = self._revise_unanchored(r.keyframe, index, t_s, None if r.status == HELD else r.T_wc)
+        if r.status == ODO_TRACKED:
+            self._placeable[t_s] = index
+        revised += self._replaced(r.replaced)
         anchor = None
         T_wc = r.T_wc
         if r.keyframe in self.keyframes:
@@ -243,6 +247,19 @@ class FusedReconstruction:
                 T_kc[:3, 3] = -velocity * min(t0 - t, carry)
                 out.append((i, first, T_kc))
         return tuple(sorted(out, key=lambda x: x[0]))
+
+    def _replaced(self, placed: tuple[tuple[float, int, np.ndarray], ...]) -> tuple[tuple[int, int, np.ndarray], ...]:
+        """The odometry's windows placed again (``(t, keyframe, T_wc)``), as revisions
+        ``(index, keyframe, T_kc)`` of the windows' anchors; the windows it will not place again
+        are forgotten."""
+        odo, out = self.geo.odometry, []
+        for t_s, k, T_wc in placed:
+            index = self._placeable.get(t_s)
+            if index is not None and k in self.keyframes:
+                out.append((index, k, odo.relative_sim(k, T_wc).T_wc))
+        pending = odo.placing_from
+        self._placeable = {t: i for t, i in self._placeable.items() if pending is not None and t >= pending}
+        return tuple(out)
 
     def _remember(self, t_s: float, vox: np.ndarray) -> None:
         self._recent[t_s] = np.array(vox, dtype=np.float32)  # a copy: encoded as the encoder thread made it
@@ -389,10 +406,12 @@ class FusedReconstruction:
         for p, rel in d.relative:
             self._add_factor("network", p, k, rel.S, rel.sigmas, robust=True)
 
-    def finish(self) -> None:
+    def finish(self) -> tuple[tuple[int, int, np.ndarray], ...]:
         """The end of the stream: the last keyframe's pointmap and factors in; the odometry's final
         bundle adjustment (:meth:`~.mapping.odometry.Odometry.refine`), whose keyframes' factors are
-        measured again and pointmaps re-fused; the graph optimised; the densifying thread released."""
+        measured again and pointmaps re-fused; the graph optimised; the densifying thread released.
+        Returns the windows the odometry placed again on the final landmarks, as
+        :attr:`WindowPose.revised` holds them."""
         self._settle()
         moved = tuple(k for k in self.geo.odometry.refine() if k in self.keyframes)
         self._refresh_odometry_factors(moved)
@@ -401,6 +420,7 @@ class FusedReconstruction:
         if self._densifier is not None:
             self._densifier.shutdown()
             self._densifier = None
+        return self._replaced(self.geo.odometry.replace_windows(final=True))
 
     def _place(self, moved: Iterable[int]) -> None:
         """The map's keyframes among ``moved`` re-fused at their optimised poses."""

@@ -322,8 +322,9 @@ class Reconstruction:
     def _descriptor(self, enc) -> np.ndarray:
         return np.asarray(self.model.descriptor(enc).cpu().numpy()[0], dtype=np.float32)
 
-    def finish(self) -> None:
-        """The end of the stream: this loop defers nothing."""
+    def finish(self) -> tuple[tuple[int, int, np.ndarray], ...]:
+        """The end of the stream: this loop defers nothing, and revises no window."""
+        return ()
 
     # --- results ---------------------------------------------------------------------------
 

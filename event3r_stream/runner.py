@@ -162,6 +162,7 @@ class Runner:
         self.sensor = voxelizer.camera
         self.rows: list[np.ndarray] = []
         self.poses: list[WindowPose] = []  # as streamed; the files place them on the final keyframes
+        self._finish_revised: tuple[tuple[int, int, np.ndarray], ...] = ()  # windows the end placed again
         self.latency_ms: list[float] = []  # window queued -> its pose out
         self.compute_ms: list[float] = []  # voxelization + encoding + reconstruction step
         self.lock = threading.Lock()  # guards the reconstruction against zenoh's query threads
@@ -237,7 +238,7 @@ class Runner:
                 blas.restore_original_limits()
                 self.stop.set()
                 with self.lock:  # the reconstruction's deferred work (the last keyframe's pointmap) in
-                    self.recon.finish()
+                    self._finish_revised = self.recon.finish()
                 summary = self.flush()
                 if self.publisher is not None:
                     self._publish_delta()  # the map's last changes (deltas go out every delta_every windows)
@@ -329,7 +330,7 @@ class Runner:
         """The trajectory, each anchored window placed on its keyframe's current optimised pose
         (caller holds the lock)."""
         rows = np.array(self.rows, dtype=np.float64).reshape(-1, 8)
-        anchors = window_anchors(self.poses)
+        anchors = window_anchors(self.poses, self._finish_revised)
         return placed_rows(rows, anchors, self.recon.keyframe_poses()) if anchors else rows
 
     # --- outputs ---------------------------------------------------------------------------
@@ -402,10 +403,12 @@ class Runner:
         )
 
 
-def window_anchors(poses: list[WindowPose]) -> dict[int, tuple[int, np.ndarray]]:
+def window_anchors(poses: list[WindowPose], finish_revised: tuple[tuple[int, int, np.ndarray], ...] = ()
+                   ) -> dict[int, tuple[int, np.ndarray]]:
     """Row -> ``(keyframe, T_kc)`` of a run's window poses in order (their anchors, the
     revisions later windows made of earlier ones, and the windows of a culled keyframe moved
-    onto the keyframe after it)."""
+    onto the keyframe after it), then the revisions made at the stream's end (``finish_revised``,
+    as :attr:`WindowPose.revised`)."""
     row_of = {p.index: i for i, p in enumerate(poses)}
     anchors: dict[int, tuple[int, np.ndarray]] = {}
     rows_on: dict[int, list[int]] = {}  # keyframe -> the rows anchored on it (some since re-anchored)
@@ -414,17 +417,21 @@ def window_anchors(poses: list[WindowPose]) -> dict[int, tuple[int, np.ndarray]]
         anchors[row] = (kf, T_kc)
         rows_on.setdefault(kf, []).append(row)
 
+    def revise(revised: tuple[tuple[int, int, np.ndarray], ...]) -> None:
+        for index, kf, T_kc in revised:
+            if index in row_of:
+                anchor(row_of[index], kf, T_kc)
+
     for i, p in enumerate(poses):
         if p.anchor is not None:
             anchor(i, *p.anchor)
-        for index, kf, T_kc in p.revised:
-            if index in row_of:
-                anchor(row_of[index], kf, T_kc)
+        revise(p.revised)
         for k, n, S_nk in p.culled:
             for row in rows_on.pop(k, []):
                 if anchors[row][0] == k:
                     T_kc = anchors[row][1]
                     anchor(row, n, (S_nk @ Sim3(T_kc[:3, :3], T_kc[:3, 3], 1.0)).T_wc)
+    revise(finish_revised)
     return anchors
 
 

@@ -27,6 +27,10 @@ whether the window became a keyframe. No trained weight is involved.
   keyframe's median depth more than ``max_scale_jump`` times off, the triangulation and the
   adjustment are undone (new landmarks that agree with a bad pose, outnumbering the old ones,
   had rescaled the map; counted in ``rejected_bundles``).
+* **Windows placed again** (``replace_windows``): a tracked window was placed on landmarks that
+  later adjustments refined, and its keyframe with them. Once the local adjustment has left its
+  keyframe behind (and at the stream's end), it is placed again by PnP on its inliers'
+  landmarks as they are then (:meth:`replace_windows`: the step's ``replaced``).
 * **Failures are counted, never raised**: a window with too few tracks keeps the last pose
   (``HELD``: pauses with no events, textureless views); PnP that fails, or gives a pose that
   moved more than ``max_speed_depths`` scene depths a second, re-initialises from the
@@ -116,6 +120,8 @@ class OdometryConfig:
     max_scale_jump: float = 2.0  # a new keyframe's adjustment that scales the map by more is undone
     max_speed_depths: float = 20.0  # a PnP pose that moved faster (keyframe median depths per second) is LOST
     final_keyframes: int = 100  # the stream's end: one bundle adjustment over the map's last this many (0: none)
+    replace_windows: bool = True  # tracked windows placed again on the adjusted landmarks once the local bundle
+    # adjustment has left their keyframe behind (and at the stream's end): :meth:`Odometry.replace_windows`
     bundle: BundleConfig = field(default_factory=BundleConfig)
 
 
@@ -126,6 +132,17 @@ class _Frame:
     t_s: float
     T_wc: np.ndarray
     ids: np.ndarray
+    uv: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Placed:
+    """A tracked window kept to be placed again on the adjusted landmarks (:meth:`Odometry.replace_windows`)."""
+
+    t_s: float
+    keyframe: int
+    S_kc: Sim3  # its pose as tracked, in the keyframe's frame and unit
+    ids: np.ndarray  # its PnP inliers' track ids
     uv: np.ndarray
 
 
@@ -143,6 +160,7 @@ class OdometryResult:
     aligned: Sim3 | None = None  # the similarity the visual-inertial initialisation applied to the world
     renamed: tuple[np.ndarray, np.ndarray] | None = None  # relocalised: (track ids, the landmark ids they now carry)
     merged: tuple[Sim3, tuple[int, ...]] | None = None  # a young map moved into an earlier one: (G, its keyframes)
+    replaced: tuple[tuple[float, int, np.ndarray], ...] = ()  # earlier windows placed again: (t, keyframe, T_wc)
 
 
 @dataclass
@@ -275,6 +293,7 @@ class Odometry:
         self._reloc_try: tuple[float, np.ndarray] | None = None  # the last window placed in an earlier map: (t, T_wc)
         self._search_wait: tuple[int, float, int] = (-1, 0.0, 0)  # (map, no scale search before this time, failed ones)
         self._tracked: list[tuple[float, np.ndarray]] = []  # the current map's tracked windows (initialisation)
+        self._placed: list[_Placed] = []  # tracked windows to be placed again (replace_windows)
         self._propagation: tuple[int, float, gtsam.PreintegratedCombinedMeasurements] | None = None
         self._last_gyro: tuple[tuple, np.ndarray] | None = None  # ((t0, t1, bias), the gyro's rotation)
         self.keyframes: dict[int, OdoKeyframe] = {}
@@ -794,10 +813,17 @@ class Odometry:
             self._T = self.keyframes[n].T_wc.copy()
             self.counts[KEYFRAME] += 1
             return OdometryResult(self._T.copy(), KEYFRAME, n, int(mask.sum()), outliers, new_keyframe=n,
-                                  moved=tuple(k for k in moved if k != n), aligned=aligned)
+                                  moved=tuple(k for k in moved if k != n), aligned=aligned,
+                                  replaced=self.replace_windows())
         self.counts[TRACKED] += 1
         if self.inertial is not None and self.vi is None:
             self._tracked.append((t_s, T_wc))
+        if c.replace_windows:
+            inliers = np.isin(ids, lm_ids[mask])  # placed again on these alone: tracks given a landmark since are
+            # triangulated from the keyframes, whose errors they share (tried with every track: the sparse demo
+            # 2.2-2.4 -> 2.3-3.1 % of its path)
+            self._placed.append(_Placed(t_s, self._current, self.relative_sim(self._current, T_wc),
+                                        ids[inliers], uv[inliers]))
         return OdometryResult(T_wc, TRACKED, self._current, int(mask.sum()), outliers)
 
     def _implausible(self, t_s: float, T_wc: np.ndarray) -> bool:
@@ -1222,6 +1248,56 @@ class Odometry:
             if len(self.landmarks) == before:
                 break
         return sorted(moved)
+
+    @property
+    def placing_from(self) -> float | None:
+        """The time of the oldest window :meth:`replace_windows` may still place again (None: none)."""
+        return self._placed[0].t_s if self._placed else None
+
+    def replace_windows(self, final: bool = False) -> tuple[tuple[float, int, np.ndarray], ...]:
+        """Tracked windows placed again, ``(t, keyframe, T_wc)``: those of keyframes the local
+        bundle adjustment has left behind (every one kept, with ``final``), by PnP from their
+        tracked pose on their inliers' landmarks as adjusted since. A window tracked against
+        landmarks still unrefined carries their errors, which its keyframe, adjusted with them,
+        no longer has. As in tracking, the gyro's turn from the window before (from the
+        keyframe, for its first) is the rotation's prior. Windows left with too few landmarks
+        keep their pose."""
+        first = self._window(self._current)[0] if self.keyframes else 0
+        due = [p for p in self._placed if final or p.keyframe < first]
+        self._placed = [p for p in self._placed if not (final or p.keyframe < first)]
+        out = []
+        last: tuple[int, float, np.ndarray] | None = None  # (keyframe, t, T_wc) of the window before
+        for p in due:
+            kf = self.keyframes.get(p.keyframe)
+            if kf is None:
+                continue
+            if last is None or last[0] != p.keyframe:
+                last = (p.keyframe, kf.t_s, kf.T_wc)
+            T_wc = self._place_again(p, kf, *last[1:])
+            if T_wc is not None:
+                out.append((p.t_s, p.keyframe, T_wc))
+            last = (p.keyframe, p.t_s, (Sim3.from_pose(kf.T_wc, kf.unit) @ p.S_kc).T_wc if T_wc is None else T_wc)
+        return tuple(out)
+
+    def _place_again(self, p: _Placed, kf: OdoKeyframe, t_before: float, T_before: np.ndarray) -> np.ndarray | None:
+        """Window ``p``'s pose on the landmarks as they are now, the gyro's turn since the pose
+        ``T_before`` at ``t_before`` its rotation's prior (None: too few inliers)."""
+        c = self.config
+        has = np.fromiter((int(j) in self.landmarks for j in p.ids), bool, len(p.ids))
+        if has.sum() < c.min_pnp_inliers:
+            return None
+        X, uv = np.stack([self.landmarks[int(j)] for j in p.ids[has]]), p.uv[has]
+        T_cw = _inverse((Sim3.from_pose(kf.T_wc, kf.unit) @ p.S_kc).T_wc)
+        turn = self._gyro_turn(t_before, p.t_s)
+        prior = () if turn is None else ((T_before[:3, :3] @ turn[0]).T, turn[1])
+        inliers = np.ones(len(X), bool)
+        for _ in range(2):  # refined, then again without the points it leaves beyond PnP's threshold
+            T_cw = refine_pose(X[inliers], uv[inliers], self.K, T_cw, *prior, pixel_sigma=c.bundle.pixel_sigma,
+                               huber_k=c.bundle.huber_k)
+            inliers = np.linalg.norm(_project(_in_camera(_inverse(T_cw), X), self.K) - uv, axis=1) < c.pnp_px
+            if inliers.sum() < c.min_pnp_inliers:
+                return None
+        return _inverse(T_cw)
 
     def _gyro_rotations(self, used: list[int]) -> list[tuple[int, int, np.ndarray, float]]:
         """The gyro's turn between consecutive keyframes of ``used`` (sorted), as bundle terms."""

@@ -31,7 +31,7 @@ from event3r_stream.events import Events
 from event3r_stream.mapping.odometry import (HELD, INIT, KEYFRAME, LOST, MERGED, RELOCALISED, ROTATION, TRACKED,
                                              Odometry, OdometryConfig, _bearings, triangulate)
 from event3r_stream.mapping.places import PlaceMatch, PlacesConfig
-from event3r_stream.mapping.sim3 import so3_exp
+from event3r_stream.mapping.sim3 import Sim3, so3_exp
 from event3r_stream.mapping.tracks import FeatureTracker
 from event3r_stream.windowing import EventWindow
 
@@ -136,6 +136,50 @@ def test_the_final_bundle_adjustment_brings_back_keyframes_the_window_left_behin
     back = np.array([np.linalg.norm(odo.keyframes[k].T_wc[:3, 3] - place[k]) for k in old])
     assert set(old) <= set(moved) and ids[0] not in moved
     assert np.all(back < 0.2 * knocked), (knocked, back)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_tracked_windows_placed_again_on_the_adjusted_landmarks_come_nearer_the_truth(seed):
+    """A 2 m sweep tracked to 1 px: each tracked window is placed again once (by the keyframe
+    steps, as the local adjustment leaves its keyframe behind, and at the stream's end), and,
+    each hung on its keyframe's final pose as the files do, the windows placed again are nearer
+    the truth (RMS, Sim(3) alignment of the keyframes) than as tracked, by 7 % at least (10-12 %
+    on these seeds). Off (``replace_windows = false``) none is."""
+    X = fs.cloud(400, seed=seed)
+    T = fs.smooth_trajectory(2 * N, span=2.0)
+
+    def run(config: OdometryConfig):
+        rng = np.random.default_rng(seed + 100)
+        odo, tracked, placed = Odometry(K, config), {}, {}
+        for k, Tk in enumerate(T):
+            r = odo.step(DT * k, *fs.tracks(Tk, X, K, W, H, rng, noise_px=1.0))
+            if r.status == TRACKED:
+                tracked[k] = (r.keyframe, odo.relative_sim(r.keyframe, r.T_wc))
+            for t, kf, T_wc in r.replaced:
+                assert round(t / DT) not in placed
+                placed[round(t / DT)] = (kf, odo.relative_sim(kf, T_wc))
+        odo.refine()
+        for t, kf, T_wc in odo.replace_windows(final=True):
+            assert round(t / DT) not in placed
+            placed[round(t / DT)] = (kf, odo.relative_sim(kf, T_wc))
+        return odo, tracked, placed
+
+    odo, tracked, placed = run(OdometryConfig())
+    assert sorted(placed) == sorted(tracked) and len(tracked) > N // 2
+
+    def positions(hung: dict) -> np.ndarray:
+        return np.stack([(Sim3.from_pose(odo.keyframes[k].T_wc, odo.keyframes[k].unit) @ S).T_wc[:3, 3]
+                         for k, S in (hung[i] for i in sorted(tracked))])
+
+    kfs = sorted(odo.keyframes)
+    S = umeyama(np.stack([odo.keyframes[k].T_wc[:3, 3] for k in kfs]),
+                T[[round(odo.keyframes[k].t_s / DT) for k in kfs], :3, 3])
+    truth = T[sorted(tracked), :3, 3]
+    err = {name: float(np.sqrt(np.mean(np.sum((S.apply(positions(hung)) - truth) ** 2, axis=1))))
+           for name, hung in (("tracked", tracked), ("placed again", placed))}
+    check_accuracy(err["placed again"] < 0.93 * err["tracked"], err)
+    _, tracked_off, placed_off = run(OdometryConfig(replace_windows=False))
+    assert tracked_off and not placed_off
 
 
 def test_bundle_adjustment_with_a_scale_anchor_refines_the_initial_pair():

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import re
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -51,7 +52,8 @@ def run_loop(mode: str, windows, truth, wrong: bool = False, frames: dict | None
              frontend: dict | None = None):
     """The loop ``[frontend] mode`` builds (more ``[frontend]`` settings in ``frontend``), over
     ``windows``; a window's "voxel grid" carries its index for the oracle. ``frames[k]`` replaces
-    window k's event frame; the tracks are cut before window ``cut``. Returns the window poses and
+    window k's event frame; the tracks are cut before window ``cut``. Returns the window poses (the
+    last one carrying the revisions of the stream's end too, which the runner applies last) and
     the loop, finished."""
     predictor = model(truth, wrong)
     cfg = {"frontend": {"mode": mode, **(frontend or {})}, "tracking": {"min_conf": 1.0}}
@@ -65,7 +67,8 @@ def run_loop(mode: str, windows, truth, wrong: bool = False, frames: dict | None
         if frames and k in frames:
             prepared = type(prepared)(frames[k])
         poses.append(recon.step(vox, w.t_ref_s, k, prepared))
-    recon.finish()
+    finished = recon.finish()
+    poses[-1] = replace(poses[-1], revised=poses[-1].revised + finished)
     return poses, recon
 
 
@@ -608,14 +611,19 @@ def test_the_written_trajectory_follows_the_optimised_keyframes():
     poses, recon = room_run("geometric")
     final = recon.keyframe_poses()
     anchors = {p.index: p.anchor for p in poses if p.anchor is not None}
-    revised = {i: (kf, T) for p in poses for i, kf, T in p.revised}
     k0 = [p.status for p in poses].index(KEYFRAME)
+    revised = {i: (kf, T) for p in poses for i, kf, T in p.revised if i < k0}
+    placed_again = {i: kf for p in poses for i, kf, _ in p.revised if i >= k0}
     assert set(range(k0, len(poses))) <= set(anchors)  # from the init keyframe on, every window
-    assert revised and set(revised) <= set(range(k0))  # earlier windows, placed when the odometry initialised
+    assert revised  # the earlier windows, placed when the odometry initialised
+    # later, the tracked windows placed again on the adjusted landmarks, on the keyframe they were tracked on
+    tracked = {p.index for p in poses if p.status == TRACKED and p.index >= k0}
+    assert placed_again and set(placed_again) <= tracked
+    assert all(kf == anchors[i][0] for i, kf in placed_again.items())
     first, second = sorted(final)[:2]
     t0, t1 = recon.keyframes[first], recon.keyframes[second]
     assert all(kf == (first if DT * i - t0 <= t1 - DT * i else second) for i, (kf, _) in revised.items())
-    anchors.update(revised)
+    anchors.update({i: (kf, T) for p in poses for i, kf, T in p.revised})
     placed = trajectory(poses).copy()
     for i, (kf, T_kc) in anchors.items():
         placed[i] = (final[kf] @ Sim3(T_kc[:3, :3], T_kc[:3, 3], 1.0)).T_wc

@@ -159,11 +159,12 @@ def test_encoding_ahead_on_its_own_thread_gives_the_poses_of_the_plain_loop(sequ
         for w in fresh.windower.windows(rec.chunks(), rec.time_range()[1] + 1):
             vox = fresh.voxelizer(w.events, w.t0_us, w.dt_us)
             poses.append(plain.step(vox, w.t_ref_s, w.index, encoded=plain.encode(vox, w)))
-        plain.finish()  # as the runner does at the end of its stream
+        finished = plain.finish()  # as the runner does at the end of its stream
     rows = outputs.read_trajectory(tmp_path / "threads" / "trajectory.tum")
     assert len(rows) == len(poses) == summary["windows"] == 15
     streamed = np.array([tum_rows([p.t_s], p.T_wc)[0] for p in poses])  # as written: on the final keyframes
-    np.testing.assert_allclose(rows, placed_rows(streamed, window_anchors(poses), plain.keyframe_poses()), atol=1e-6)
+    np.testing.assert_allclose(rows, placed_rows(streamed, window_anchors(poses, finished), plain.keyframe_poses()),
+                               atol=1e-6)
     assert summary["tracking"] == plain.counts
 
 
@@ -334,7 +335,8 @@ def test_viewer_recording_is_written_when_asked(sequence, checkpoint, tmp_path):
 def test_the_windows_of_a_culled_keyframe_are_written_where_they_were_on_the_next_one():
     """A window anchored on keyframe 1 (graph poses with scales of their own) is moved onto
     keyframe 2 when 1 is culled (``WindowPose.culled``): its written pose is the same as before
-    the cull, and it follows keyframe 2 when the optimisation moves that one."""
+    the cull, and it follows keyframe 2 when the optimisation moves that one. A revision made at
+    the stream's end (the window placed again) comes after all of that."""
     from event3r_stream.mapping.sim3 import Sim3, so3_exp
     from event3r_stream.pipeline import TRACKED, WindowPose
     from event3r_stream.poses import matrices, tum_rows
@@ -354,3 +356,9 @@ def test_the_windows_of_a_culled_keyframe_are_written_where_they_were_on_the_nex
     moved = Sim3(so3_exp([0.0, 0.0, 0.2]), np.array([0.5, 0.0, 0.0]), 1.0) @ poses[2]
     np.testing.assert_allclose(placed_rows(rows, anchors, {2: moved})[0, 1:4],
                                (moved @ poses[2].inverse() @ Sim3.from_pose(matrices(before[:1])[0])).t, atol=1e-9)
+    # the stream's end placed the window again: that anchor is applied last
+    T_again = Sim3(so3_exp([0.0, 0.1, 0.0]), np.array([0.0, 0.3, 0.0]), 1.0).T_wc
+    final = window_anchors([anchored, cull], finish_revised=((0, 2, T_again),))
+    assert final[0][0] == 2 and np.array_equal(final[0][1], T_again)
+    np.testing.assert_allclose(matrices(placed_rows(rows, final, {2: poses[2]})[:1])[0], (poses[2] @ Sim3(
+        T_again[:3, :3], T_again[:3, 3], 1.0)).T_wc, atol=1e-9)
