@@ -12,6 +12,8 @@ initialisation, and the IMU terms of the keyframe bundle adjustment.
   its scale's standard error is large, the odometry searches the scale about it with the tracks
   and the IMU in one adjustment (``Odometry._search_scale``, :func:`profile_minimum`): the linear
   solve takes the visual positions as exact, and their errors bias its scale low.
+* **Windows between keyframes** (:func:`place_windows`): their PnP poses and IMU factors from
+  each to the next, between two keyframes' solved states (:class:`NavPoint`).
 * **Bundle terms** (:class:`InertialTerms`): ``CombinedImuFactor`` between consecutive keyframes
   (a bias random-walk factor and loose velocity priors where the IMU has a gap), priors on the
   velocity and bias of keyframes held fixed, read back after the solve.
@@ -22,6 +24,7 @@ from __future__ import annotations
 import bisect
 import logging
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Callable
 
 import gtsam
@@ -487,3 +490,55 @@ class InertialTerms:
         vel = {k: (self.velocity[k] if k in self.fixed else np.asarray(result.atVector(V(k)))) for k in self.ids}
         bias = {k: (self.bias[k] if k in self.fixed else bias_vector(result.atConstantBias(B(k)))) for k in self.ids}
         return vel, bias
+
+
+@dataclass(frozen=True)
+class NavPoint:
+    """A keyframe's solved state: time, camera pose, world velocity, bias ``[acc, gyro]``."""
+
+    t_s: float
+    T_wc: np.ndarray
+    velocity: np.ndarray
+    bias: np.ndarray
+
+
+def place_windows(inertial: Inertial, start: NavPoint, end: NavPoint | None,
+                  windows: list[tuple[float, np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+    """The poses of ``windows`` (``(t, T_wc, information)``: each one's PnP pose and its (6, 6)
+    information in ``Pose3``'s tangent) between two keyframes' states (``end`` None: after the
+    last), with IMU factors from each to the next: between keyframes the IMU measures the motion
+    more finely than PnP does window by window. The keyframes' states are held (their priors'
+    sigmas: ``fixed_velocity_sigma``, ``fixed_bias_sigma``). Returns the windows' ``T_wc``, or
+    their PnP poses where the IMU does not cover the span or the solve fails."""
+    if not windows:
+        return []
+    stops = [start.t_s] + [t for t, _, _ in windows] + ([end.t_s] if end is not None else [])
+    if not inertial.covers(stops[0], stops[-1]):
+        return [T for _, T, _ in windows]
+    ids = list(range(len(stops)))
+    X = partial(gtsam.symbol, "x")
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    held = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+    velocity, poses = {0: start.velocity}, {0: start.T_wc}
+    for i, t in enumerate(stops[1:], 1):  # starting guesses: the IMU carried on from the keyframe
+        nav = inertial.preintegrate(stops[i - 1], t, start.bias).predict(
+            gtsam.NavState(gtsam.Pose3(poses[i - 1]), velocity[i - 1]), make_bias(start.bias))
+        velocity[i], poses[i] = np.asarray(nav.velocity()), nav.pose().matrix()
+    for i, (_, T, info) in enumerate(windows, 1):
+        values.insert(X(i), gtsam.Pose3(poses[i]))
+        graph.add(gtsam.PriorFactorPose3(X(i), gtsam.Pose3(T), gtsam.noiseModel.Gaussian.Information(info)))
+    fixed = set()
+    for i, point in ((0, start), (len(stops) - 1, end)):
+        if point is not None:
+            values.insert(X(i), gtsam.Pose3(point.T_wc))
+            graph.add(gtsam.PriorFactorPose3(X(i), gtsam.Pose3(point.T_wc), held))
+            velocity[i] = point.velocity
+            fixed.add(i)
+    terms = InertialTerms(inertial, ids, dict(zip(ids, stops)), velocity,
+                          {i: (end.bias if end is not None and i == ids[-1] else start.bias) for i in ids}, fixed)
+    terms.add_to(graph, values, X)
+    try:
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
+    except RuntimeError:
+        return [T for _, T, _ in windows]
+    return [result.atPose3(X(i)).matrix() for i in range(1, len(windows) + 1)]

@@ -30,7 +30,9 @@ whether the window became a keyframe. No trained weight is involved.
 * **Windows placed again** (``replace_windows``): a tracked window was placed on landmarks that
   later adjustments refined, and its keyframe with them. Once the local adjustment has left its
   keyframe behind (and at the stream's end), it is placed again by PnP on its inliers'
-  landmarks as they are then (:meth:`replace_windows`: the step's ``replaced``).
+  landmarks as they are then, and with the IMU once the keyframes have its states: between two
+  keyframes the IMU measures the motion more finely than PnP does window by window
+  (:meth:`replace_windows`: the step's ``replaced``).
 * **Failures are counted, never raised**: a window with too few tracks keeps the last pose
   (``HELD``: pauses with no events, textureless views); PnP that fails, or gives a pose that
   moved more than ``max_speed_depths`` scene depths a second, re-initialises from the
@@ -81,9 +83,10 @@ import numpy as np
 import gtsam
 
 from .bundle import BundleConfig, Observations, adjust, bundle_adjust, reprojection_errors
-from .inertial import Inertial, Initialisation, InertialTerms, initialise, make_bias, profile_minimum
+from .inertial import (Inertial, Initialisation, InertialTerms, NavPoint, initialise, make_bias, place_windows,
+                       profile_minimum)
 from .places import PlaceMatch, PlacesConfig
-from .resection import fuse_rotation, refine_pose, translation_given_rotation
+from .resection import fuse_rotation, pose_information, refine_pose, translation_given_rotation
 from .sim3 import Sim3, so3_log
 
 # What a window's geometric pose is based on.
@@ -1260,28 +1263,49 @@ class Odometry:
         tracked pose on their inliers' landmarks as adjusted since. A window tracked against
         landmarks still unrefined carries their errors, which its keyframe, adjusted with them,
         no longer has. As in tracking, the gyro's turn from the window before (from the
-        keyframe, for its first) is the rotation's prior. Windows left with too few landmarks
+        keyframe, for its first) is the rotation's prior. Once the visual-inertial
+        initialisation has given the keyframes states, the windows between two are placed with
+        the IMU too (:func:`~.inertial.place_windows`). Windows left with too few landmarks
         keep their pose."""
         first = self._window(self._current)[0] if self.keyframes else 0
         due = [p for p in self._placed if final or p.keyframe < first]
         self._placed = [p for p in self._placed if not (final or p.keyframe < first)]
         out = []
-        last: tuple[int, float, np.ndarray] | None = None  # (keyframe, t, T_wc) of the window before
-        for p in due:
-            kf = self.keyframes.get(p.keyframe)
-            if kf is None:
-                continue
-            if last is None or last[0] != p.keyframe:
-                last = (p.keyframe, kf.t_s, kf.T_wc)
-            T_wc = self._place_again(p, kf, *last[1:])
-            if T_wc is not None:
-                out.append((p.t_s, p.keyframe, T_wc))
-            last = (p.keyframe, p.t_s, (Sim3.from_pose(kf.T_wc, kf.unit) @ p.S_kc).T_wc if T_wc is None else T_wc)
+        for k, group in itertools.groupby(due, key=lambda p: p.keyframe):
+            kf = self.keyframes.get(k)
+            if kf is not None:
+                out += self._replace_group(kf, list(group))
         return tuple(out)
 
-    def _place_again(self, p: _Placed, kf: OdoKeyframe, t_before: float, T_before: np.ndarray) -> np.ndarray | None:
+    def _replace_group(self, kf: OdoKeyframe, group: list[_Placed]) -> list[tuple[float, int, np.ndarray]]:
+        """The windows ``group`` tracked on keyframe ``kf`` (in time order), placed again."""
+        placed, t_before, T_before = [], kf.t_s, kf.T_wc
+        for p in group:
+            found = self._place_again(p, kf, t_before, T_before)
+            if found is not None:
+                placed.append((p.t_s, *found))
+            t_before, T_before = p.t_s, (Sim3.from_pose(kf.T_wc, kf.unit) @ p.S_kc).T_wc if found is None else found[0]
+        start, end = self._states_about(kf, placed)
+        if start is not None:
+            poses = place_windows(self.inertial, start, end, placed)
+            placed = [(t, T, info) for (t, _, info), T in zip(placed, poses)]
+        return [(t, kf.id, T) for t, T, _ in placed]
+
+    def _states_about(self, kf: OdoKeyframe, placed: list) -> tuple[NavPoint | None, NavPoint | None]:
+        """The solved states of keyframe ``kf`` and of the next keyframe of its map after the
+        windows ``placed`` (None without the IMU's states, or with no windows)."""
+        if not placed or self.vi is None or kf.velocity is None or kf.id < self._map_start:
+            return None, None
+        later = [k for k in self.keyframes.values() if k.id > kf.id and k.t_s > placed[-1][0]]
+        nxt = min(later, key=lambda k: k.t_s) if later else None
+        end = None if nxt is None or nxt.velocity is None else NavPoint(nxt.t_s, nxt.T_wc, nxt.velocity, nxt.bias)
+        return NavPoint(kf.t_s, kf.T_wc, kf.velocity, kf.bias), end
+
+    def _place_again(self, p: _Placed, kf: OdoKeyframe, t_before: float, T_before: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray] | None:
         """Window ``p``'s pose on the landmarks as they are now, the gyro's turn since the pose
-        ``T_before`` at ``t_before`` its rotation's prior (None: too few inliers)."""
+        ``T_before`` at ``t_before`` its rotation's prior, and the pose's information from its
+        inliers (at the pixel sigma of the adjustments with the IMU); None: too few inliers."""
         c = self.config
         has = np.fromiter((int(j) in self.landmarks for j in p.ids), bool, len(p.ids))
         if has.sum() < c.min_pnp_inliers:
@@ -1297,7 +1321,8 @@ class Odometry:
             inliers = np.linalg.norm(_project(_in_camera(_inverse(T_cw), X), self.K) - uv, axis=1) < c.pnp_px
             if inliers.sum() < c.min_pnp_inliers:
                 return None
-        return _inverse(T_cw)
+        sigma = c.bundle.pixel_sigma if self.inertial is None else self.inertial.config.visual_pixel_sigma
+        return _inverse(T_cw), pose_information(X[inliers], uv[inliers], self.K, T_cw, sigma, c.bundle.huber_k)
 
     def _gyro_rotations(self, used: list[int]) -> list[tuple[int, int, np.ndarray, float]]:
         """The gyro's turn between consecutive keyframes of ``used`` (sorted), as bundle terms."""

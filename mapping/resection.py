@@ -24,20 +24,10 @@ def refine_pose(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_cw: np.ndarray,
     when given. Perturbations act on the camera frame: ``x_c -> Exp(w) x_c + v``."""
     R, t = np.array(T_cw[:3, :3], dtype=np.float64), np.array(T_cw[:3, 3], dtype=np.float64)
     X, uv = np.asarray(X, dtype=np.float64), np.asarray(uv, dtype=np.float64)
-    fx, fy = K[0, 0], K[1, 1]
     prior = R_cw_prior is not None and np.isfinite(rotation_sigma) and rotation_sigma > 0
-    J = np.zeros((len(X), 2, 6))
     for _ in range(iterations):
-        Xc = X @ R.T + t
-        x, y, z = Xc[:, 0], Xc[:, 1], np.maximum(Xc[:, 2], 1e-9)
-        e = np.stack([fx * x / z + K[0, 2], fy * y / z + K[1, 2]], axis=1) - uv
-        # d(pixel)/d[w, v]: the projection's Jacobian times [-[x_c]x, I]
-        J[:, 0, :] = np.stack([-fx * x * y / z ** 2, fx * (1 + x ** 2 / z ** 2), -fx * y / z,
-                               fx / z, np.zeros_like(z), -fx * x / z ** 2], axis=1)
-        J[:, 1, :] = np.stack([-fy * (1 + y ** 2 / z ** 2), fy * x * y / z ** 2, fy * x / z,
-                               np.zeros_like(z), fy / z, -fy * y / z ** 2], axis=1)
-        norm = np.linalg.norm(e, axis=1) / pixel_sigma
-        w = np.sqrt(np.where(norm <= huber_k, 1.0, huber_k / np.maximum(norm, 1e-12))) / pixel_sigma
+        e, J = _residuals(X, uv, K, R, t)
+        w = np.sqrt(_huber_weights(e, pixel_sigma, huber_k))
         Jw = (J * w[:, None, None]).reshape(-1, 6)
         H = Jw.T @ Jw
         g = Jw.T @ (e * w[:, None]).reshape(-1)
@@ -56,6 +46,38 @@ def refine_pose(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_cw: np.ndarray,
     out = np.eye(4)
     out[:3, :3], out[:3, 3] = R, t
     return out
+
+
+def pose_information(X: np.ndarray, uv: np.ndarray, K: np.ndarray, T_cw: np.ndarray, pixel_sigma: float = 1.0,
+                     huber_k: float = 1.345) -> np.ndarray:
+    """The (6, 6) information of the pose ``T_cw`` from points ``X`` seen at pixels ``uv``
+    (Huber-weighted, at ``pixel_sigma``), in gtsam's ``Pose3`` tangent ``[rotation, translation]``
+    of ``T_wc`` (the camera-frame perturbation :func:`refine_pose` uses, negated: the same matrix)."""
+    e, J = _residuals(np.asarray(X, dtype=np.float64), np.asarray(uv, dtype=np.float64), K, T_cw[:3, :3], T_cw[:3, 3])
+    Jw = (J * np.sqrt(_huber_weights(e, pixel_sigma, huber_k))[:, None, None]).reshape(-1, 6)
+    return Jw.T @ Jw
+
+
+def _residuals(X: np.ndarray, uv: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Reprojection errors (N, 2) of ``X`` under ``x_c = R X + t`` and their Jacobians (N, 2, 6)
+    in the perturbation ``x_c -> Exp(w) x_c + v``: the projection's times ``[-[x_c]x, I]``."""
+    fx, fy = K[0, 0], K[1, 1]
+    Xc = X @ R.T + t
+    x, y, z = Xc[:, 0], Xc[:, 1], np.maximum(Xc[:, 2], 1e-9)
+    e = np.stack([fx * x / z + K[0, 2], fy * y / z + K[1, 2]], axis=1) - uv
+    J = np.zeros((len(X), 2, 6))
+    J[:, 0, :] = np.stack([-fx * x * y / z ** 2, fx * (1 + x ** 2 / z ** 2), -fx * y / z,
+                           fx / z, np.zeros_like(z), -fx * x / z ** 2], axis=1)
+    J[:, 1, :] = np.stack([-fy * (1 + y ** 2 / z ** 2), fy * x * y / z ** 2, fy * x / z,
+                           np.zeros_like(z), fy / z, -fy * y / z ** 2], axis=1)
+    return e, J
+
+
+def _huber_weights(e: np.ndarray, pixel_sigma: float, huber_k: float) -> np.ndarray:
+    """Each residual's weight (N,): Huber's on its norm in sigmas, over ``pixel_sigma`` squared."""
+    norm = np.linalg.norm(e, axis=1) / pixel_sigma
+    return np.where(norm <= huber_k, 1.0, huber_k / np.maximum(norm, 1e-12)) / pixel_sigma ** 2
 
 
 def _exp(w: np.ndarray) -> np.ndarray:

@@ -429,3 +429,35 @@ def test_the_imu_refines_the_direction_of_gravity_a_start_left():
     (gyro, acc), (gyro_held, acc_held) = err[InertialConfig().gauge_tilt_sigma], err[1e-6]
     assert gyro < 2e-3 and acc < 0.02, err
     assert gyro_held > 1.5 * gyro and acc_held > 1.5 * acc, err
+
+
+def test_windows_between_two_keyframes_states_are_placed_by_the_imu():
+    """Windows 50 ms apart between two keyframes whose states are known, each given a PnP pose
+    2 cm and 0.6 degrees off the truth (the information saying so): with the IMU factors from each
+    to the next (the bias known to 0.01), they come within 3 mm of the true positions; after the
+    last keyframe (no state ahead) within 5 mm; where the IMU does not cover the span they keep
+    their PnP poses."""
+    from event3r_stream.mapping.inertial import NavPoint, place_windows
+    from event3r_stream.mapping.sim3 import so3_exp
+
+    inertial = _inertial(motion.imu(2.0, bias=BIAS, noise=ImuNoise()))
+    rng = np.random.default_rng(4)
+    info = np.diag([1 / 0.01 ** 2] * 3 + [1 / 0.02 ** 2] * 3)
+    known = BIAS + rng.normal(scale=0.01, size=6) * [1, 1, 1, 0.1, 0.1, 0.1]
+    start, end = (NavPoint(t, motion.pose(t), motion.velocity(t), known) for t in (1.0, 1.4))
+    times = [1.05, 1.1, 1.15, 1.2, 1.25, 1.3, 1.35]
+    windows = []
+    for t in times:
+        T = motion.pose(t)
+        T[:3, :3] = T[:3, :3] @ so3_exp(rng.normal(scale=0.01, size=3))
+        T[:3, 3] += rng.normal(scale=0.02, size=3)
+        windows.append((t, T, info))
+    given = np.array([np.linalg.norm(T[:3, 3] - motion.pose(t)[:3, 3]) for t, T, _ in windows])
+    for ahead, bound in ((end, 0.003), (None, 0.005)):
+        placed = place_windows(inertial, start, ahead, windows)
+        err = np.array([np.linalg.norm(T[:3, 3] - motion.pose(t)[:3, 3]) for t, T in zip(times, placed)])
+        assert err.max() < bound and given.mean() > 5 * err.max(), (err, given)
+    last = NavPoint(1.9, motion.pose(1.9), motion.velocity(1.9), known)
+    beyond = [(t + 1.0, T, I) for t, T, I in windows]  # 2.05-2.35 s: past the samples' end
+    kept = place_windows(inertial, last, None, beyond)
+    assert all(np.array_equal(a, T) for a, (_, T, _) in zip(kept, beyond))
