@@ -92,10 +92,11 @@ def align(ref_rows: np.ndarray, est_rows: np.ndarray, max_diff: float = 0.01, co
     a copy) and the alignment ``p -> s R p + t`` that maps estimate coordinates onto the reference.
     evo refuses a cross-covariance of rank under 2: positions on a line (a slider's ground
     truth, or an estimate that moved straight). The least-squares alignment is then still
-    Umeyama's closed form, free only in the rotation about the line, which changes neither ATE
-    nor RPE; :func:`~event3r_stream.mapping.geometry.umeyama` takes the SVD's. An estimate or a
-    reference that stood still has none at all: the estimate is moved onto the reference's
-    centroid instead (R = I, s = 1).
+    Umeyama's closed form (:func:`~event3r_stream.mapping.geometry.umeyama`), free only in the
+    rotation about the line, which the positions cannot tell but the map placed with it shows:
+    that rotation is taken from the cameras' orientations (:func:`_turn_about_line`). An
+    estimate or a reference that stood still has none at all: the estimate is moved onto the
+    reference's centroid instead (R = I, s = 1).
     """
     from evo.core import sync
     from evo.core.geometry import GeometryException
@@ -110,6 +111,7 @@ def align(ref_rows: np.ndarray, est_rows: np.ndarray, max_diff: float = 0.01, co
         try:
             S = umeyama(est.positions_xyz, ref.positions_xyz, with_scale=correct_scale)
             R, t, s = S.R, S.t, S.s
+            R, t = _turn_about_line(ref, est, R, t, s)
         except ValueError:
             R, s = np.eye(3), 1.0
             t = ref.positions_xyz.mean(axis=0) - est.positions_xyz.mean(axis=0)
@@ -118,6 +120,22 @@ def align(ref_rows: np.ndarray, est_rows: np.ndarray, max_diff: float = 0.01, co
         aligned.scale(s)
         aligned.transform(T)
     return ref, aligned, R, t, float(s)
+
+
+def _turn_about_line(ref, est, R: np.ndarray, t: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The alignment ``p -> s R p + t`` of an estimate onto a reference on a line, turned about
+    that line (through the reference's centroid) so that the aligned cameras' orientations
+    agree best with the reference's (chordal least squares: the angle maximising
+    ``tr(R_d(a)^T M)``, ``M`` the sum of the relative rotations)."""
+    P = ref.positions_xyz
+    c = P.mean(axis=0)
+    d = np.linalg.svd(P - c)[2][0]  # the line's direction
+    M = sum(Tr[:3, :3] @ (R @ Te[:3, :3]).T for Tr, Te in zip(ref.poses_se3, est.poses_se3))
+    dx = np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
+    # R_d(a) = cos a (I - d d^T) + sin a [d]x + d d^T
+    a = np.arctan2(np.sum(dx * M), np.trace(M) - d @ M @ d)
+    turn = np.cos(a) * (np.eye(3) - np.outer(d, d)) + np.sin(a) * dx + np.outer(d, d)
+    return turn @ R, turn @ (t - c) + c
 
 
 def trajectory_metrics(

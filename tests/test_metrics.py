@@ -81,6 +81,23 @@ def test_a_straight_reference_is_still_aligned_in_sim3():
     assert bent["ate_rmse"] > 2 * m["ate_rmse"]  # a step that alignment cannot remove still counts
 
 
+def test_a_straight_references_turn_about_its_line_comes_from_the_cameras():
+    """On a line the positions leave the similarity free about the line; the cameras'
+    orientations fix it, so a map point seen by the estimate lands where the reference has it
+    (a slider's map is placed right for Accuracy and Completion)."""
+    t = np.linspace(0, 2, 40)
+    pos = np.column_stack([2.0 * t, 0.5 * t, np.zeros_like(t)])
+    rng = np.random.default_rng(1)
+    cams = Rotation.from_euler("xyz", [0.3, -0.2, 1.0]) * Rotation.from_rotvec(rng.normal(scale=0.01, size=(40, 3)))
+    S = Rotation.from_euler("xyz", [0.4, 1.1, -0.7])  # reference -> estimate, with scale 0.3 and a shift
+    est_pos = 0.3 * S.apply(pos) + [1.0, -2.0, 0.5] + 0.003 * rng.normal(size=pos.shape)
+    _, _, R, shift, s = metrics.align(_tum(t, pos, cams.as_quat()), _tum(t, est_pos, (S * cams).as_quat()))
+    point = np.array([1.0, 3.0, 2.0])  # a point of the reference's world, as the estimate's map holds it
+    seen = 0.3 * S.apply(point) + [1.0, -2.0, 0.5]
+    np.testing.assert_allclose(s * R @ seen + shift, point, atol=0.05)
+    assert np.degrees(Rotation.from_matrix(R @ S.as_matrix()).magnitude()) < 0.5
+
+
 def test_ate_equals_a_known_residual_that_alignment_cannot_remove():
     # Cube corners, each pushed along x by d * (sign product): the push has zero mean and no
     # rotational or scale moment, so the best rigid alignment is the identity and ATE = d.
