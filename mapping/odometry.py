@@ -1284,7 +1284,7 @@ class Odometry:
             found = self._place_again(p, kf, t_before, T_before)
             if found is not None:
                 placed.append((p.t_s, *found))
-            t_before, T_before = p.t_s, (Sim3.from_pose(kf.T_wc, kf.unit) @ p.S_kc).T_wc if found is None else found[0]
+            t_before, T_before = p.t_s, self._as_tracked(kf, p) if found is None else found[0]
         start, end = self._states_about(kf, placed)
         if start is not None:
             poses = place_windows(self.inertial, start, end, placed)
@@ -1301,6 +1301,11 @@ class Odometry:
         end = None if nxt is None or nxt.velocity is None else NavPoint(nxt.t_s, nxt.T_wc, nxt.velocity, nxt.bias)
         return NavPoint(kf.t_s, kf.T_wc, kf.velocity, kf.bias), end
 
+    @staticmethod
+    def _as_tracked(kf: OdoKeyframe, p: _Placed) -> np.ndarray:
+        """Window ``p``'s ``T_wc`` as tracked, on its keyframe ``kf`` where that is now."""
+        return (Sim3.from_pose(kf.T_wc, kf.unit) @ p.S_kc).T_wc
+
     def _place_again(self, p: _Placed, kf: OdoKeyframe, t_before: float, T_before: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray] | None:
         """Window ``p``'s pose on the landmarks as they are now, the gyro's turn since the pose
@@ -1311,7 +1316,7 @@ class Odometry:
         if has.sum() < c.min_pnp_inliers:
             return None
         X, uv = np.stack([self.landmarks[int(j)] for j in p.ids[has]]), p.uv[has]
-        T_cw = _inverse((Sim3.from_pose(kf.T_wc, kf.unit) @ p.S_kc).T_wc)
+        T_cw = _inverse(self._as_tracked(kf, p))
         turn = self._gyro_turn(t_before, p.t_s)
         prior = () if turn is None else ((T_before[:3, :3] @ turn[0]).T, turn[1])
         inliers = np.ones(len(X), bool)
