@@ -239,6 +239,7 @@ class Runner:
                 self.stop.set()
                 with self.lock:  # the reconstruction's deferred work (the last keyframe's pointmap) in
                     self._finish_revised = self.recon.finish()
+                    self._depth_cache.clear()  # the end refines keyframes that no window reported moved
                 summary = self.flush()
                 if self.publisher is not None:
                     self._publish_delta()  # the map's last changes (deltas go out every delta_every windows)

@@ -104,6 +104,25 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, checkpoint):
     assert len(err) == 1 and "nope.h5" in err[0] and "no such file" in err[0]
 
 
+def test_the_files_written_at_the_end_do_not_depend_on_when_the_run_flushed_before(sequence, checkpoint, tmp_path):
+    """The end refines keyframes that no window reported moved (the final bundle adjustment, the
+    stale keyframes densified again): the files flushed after every window and those flushed at
+    the end alone hold the same trajectory and the same keyframe depth."""
+    written = {}
+    for name, every in (("each window", 1e-9), ("the end alone", 1e9)):
+        config = tmp_path / f"flush_{every:g}.toml"
+        config.write_text(f'extends = "default"\n[run]\nflush_s = {every}\n')
+        out = tmp_path / name.replace(" ", "_")
+        assert main(["run", str(sequence), "--out", str(out), "--checkpoint", str(checkpoint), "--no-zenoh",
+                     "--config", str(config)]) == 0
+        written[name] = (outputs.read_trajectory(out / "trajectory.tum"), outputs.read_keyframes(out / "keyframes.h5"))
+    (rows_a, kf_a), (rows_b, kf_b) = written.values()
+    np.testing.assert_array_equal(rows_a, rows_b)
+    assert len(kf_a.t) >= 2
+    np.testing.assert_array_equal(kf_a.depth, kf_b.depth)
+    np.testing.assert_array_equal(kf_a.conf, kf_b.conf)
+
+
 def test_sigterm_mid_run_leaves_valid_outputs(sequence, checkpoint, tmp_path):
     config = tmp_path / "fast_flush.toml"
     config.write_text('extends = "default"\n[run]\nflush_s = 0.2\n')
