@@ -77,6 +77,9 @@ class InertialConfig:
     loose_velocity_sigma: float = 10.0  # a velocity no IMU factor reaches (m/s)
     rotation_prior: bool = True  # the gyro's turn as a prior on PnP's rotation and, before the initialisation, the keyframes'
     rotation_rate_sigma: float = 0.02  # ... its sigma per second of the turn (rad/s: an unknown bias of that size)
+    fit_gyro_bias: bool = True  # before the initialisation, the gyro bias fitted to the bearings' rotations while a
+    bias_fit_s: float = 2.0  # map waits for parallax (a prior of rotation_rate_sigma), over this many seconds of them,
+    bias_fit_min_s: float = 0.5  # used once the wait has lasted this long (a translating camera starts its map sooner)
 
 
 def bias_vector(b: gtsam.imuBias.ConstantBias) -> np.ndarray:
@@ -224,24 +227,58 @@ class Initialisation:
 
 
 def gyro_bias(inertial: Inertial, times: list[float], R_wc: list[np.ndarray], iterations: int = 4) -> np.ndarray:
-    """The gyroscope bias that best explains the keyframes' visual rotations: Gauss-Newton on
-    each pair's gyro-only rotation, linearised in the bias once (numeric Jacobian about zero,
-    as VINS-Mono does with the preintegration's), so each pair is integrated four times."""
-    pairs = list(zip(times[:-1], times[1:], R_wc[:-1], R_wc[1:]))
-    h = 1e-4
-    R0 = [inertial.rotation(t0, t1) for t0, t1, _, _ in pairs]
-    J = [np.stack([so3_log(R.T @ inertial.rotation(t0, t1, d)) / h for d in np.eye(3) * h], axis=1)
-         for R, (t0, t1, _, _) in zip(R0, pairs)]
-    visual = [Ri.T @ Rj for _, _, Ri, Rj in pairs]
-    A = -np.concatenate(J)  # d r / d bg to first order
-    bg = np.zeros(3)
-    for _ in range(iterations):
-        r = np.concatenate([so3_log((R @ so3_exp(Jp @ bg)).T @ V) for R, Jp, V in zip(R0, J, visual)])
-        step = np.linalg.lstsq(A, -r, rcond=None)[0]
-        bg = bg + step
-        if np.linalg.norm(step) < 1e-6:
-            break
-    return bg
+    """The gyroscope bias that best explains the keyframes' visual rotations (:class:`GyroBiasFit`
+    on each consecutive pair)."""
+    fit = GyroBiasFit(inertial)
+    for t0, t1, Ri, Rj in zip(times[:-1], times[1:], R_wc[:-1], R_wc[1:]):
+        fit.add(t0, t1, Ri.T @ Rj)
+    return fit.solve(iterations)
+
+
+class GyroBiasFit:
+    """The gyroscope bias from visual rotations between pairs of times: Gauss-Newton on each
+    pair's gyro-only rotation, linearised in the bias once (numeric Jacobian about zero, as
+    VINS-Mono does with the preintegration's), so each pair is integrated four times, when added.
+    ``prior_sigma`` (rad/s): a zero-mean prior on the bias, each pair's rotation held at
+    ``sigma`` (rad)."""
+
+    def __init__(self, inertial: Inertial, prior_sigma: float = np.inf):
+        self.inertial = inertial
+        self.prior_sigma = prior_sigma
+        self._pairs: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, float]] = []  # (t1, R0, J, visual, sigma)
+
+    def __len__(self) -> int:
+        return len(self._pairs)
+
+    def add(self, t0: float, t1: float, R_01: np.ndarray, sigma: float = 1.0) -> None:
+        """A visual rotation ``R_01`` (the camera at ``t1`` in its frame at ``t0``)."""
+        h = 1e-4
+        R0 = self.inertial.rotation(t0, t1)
+        J = np.stack([so3_log(R0.T @ self.inertial.rotation(t0, t1, d)) / h for d in np.eye(3) * h], axis=1)
+        self._pairs.append((t1, R0, J, np.asarray(R_01), sigma))
+
+    def forget_before(self, t: float) -> None:
+        """Drop the pairs that end before ``t``."""
+        self._pairs = [p for p in self._pairs if p[0] >= t]
+
+    def solve(self, iterations: int = 4) -> np.ndarray:
+        """The bias (3,) in the IMU frame (zero without pairs)."""
+        if not self._pairs:
+            return np.zeros(3)
+        w = np.repeat([1.0 / s for *_, s in self._pairs], 3)
+        A = -np.concatenate([J for _, _, J, _, _ in self._pairs]) * w[:, None]  # d r / d bg to first order
+        if np.isfinite(self.prior_sigma):
+            A = np.vstack([A, np.eye(3) / self.prior_sigma])
+        bg = np.zeros(3)
+        for _ in range(iterations):
+            r = np.concatenate([so3_log((R @ so3_exp(J @ bg)).T @ V) for _, R, J, V, _ in self._pairs]) * w
+            if np.isfinite(self.prior_sigma):
+                r = np.concatenate([r, bg / self.prior_sigma])
+            step = np.linalg.lstsq(A, -r, rcond=None)[0]
+            bg = bg + step
+            if np.linalg.norm(step) < 1e-6:
+                break
+        return bg
 
 
 def _tangent_basis(g: np.ndarray) -> np.ndarray:

@@ -83,8 +83,8 @@ import numpy as np
 import gtsam
 
 from .bundle import BundleConfig, Observations, adjust, bundle_adjust, reprojection_errors
-from .inertial import (Inertial, Initialisation, InertialTerms, NavPoint, initialise, make_bias, place_windows,
-                       profile_minimum)
+from .inertial import (GyroBiasFit, Inertial, Initialisation, InertialTerms, NavPoint, initialise, make_bias,
+                       place_windows, profile_minimum)
 from .places import PlaceMatch, PlacesConfig
 from .resection import fuse_rotation, pose_information, refine_pose, translation_given_rotation
 from .sim3 import Sim3, so3_log
@@ -297,6 +297,9 @@ class Odometry:
         self._search_wait: tuple[int, float, int] = (-1, 0.0, 0)  # (map, no scale search before this time, failed ones)
         self._tracked: list[tuple[float, np.ndarray]] = []  # the current map's tracked windows (initialisation)
         self._placed: list[_Placed] = []  # tracked windows to be placed again (replace_windows)
+        self._bias_fit = None if inertial is None else GyroBiasFit(inertial, inertial.config.rotation_rate_sigma)
+        self._rotation_bias = np.zeros(3)  # the gyro bias the bearings' rotations gave (before the first keyframe)
+        self._turning_since: float | None = None  # when the first map began to wait for parallax
         self._propagation: tuple[int, float, gtsam.PreintegratedCombinedMeasurements] | None = None
         self._last_gyro: tuple[tuple, np.ndarray] | None = None  # ((t0, t1, bias), the gyro's rotation)
         self.keyframes: dict[int, OdoKeyframe] = {}
@@ -393,7 +396,8 @@ class Odometry:
 
     @property
     def gyro_bias(self) -> np.ndarray:
-        """The gyroscope bias estimate (zero until the visual-inertial initialisation)."""
+        """The gyroscope bias estimate (zero until the visual-inertial initialisation; the windows
+        turning in place before the first map take :meth:`_fit_gyro_bias`'s)."""
         kf = self.keyframes.get(self._current)
         if kf is not None and kf.bias is not None:
             return kf.bias[3:]
@@ -415,23 +419,25 @@ class Odometry:
         nav = pim.predict(gtsam.NavState(gtsam.Pose3(kf.T_wc), kf.velocity), make_bias(kf.bias))
         return nav.pose().matrix(), np.asarray(nav.velocity())
 
-    def _gyro(self, t0_s: float | None, t1_s: float) -> np.ndarray | None:
-        """``R_01``: the gyro's rotation from ``t0`` to ``t1`` (less the bias estimate), None where
-        the IMU does not cover the step (yet). The last one is kept: a tracked window asks for its
-        step twice (the prediction, then the prior)."""
+    def _gyro(self, t0_s: float | None, t1_s: float, bias: np.ndarray | None = None) -> np.ndarray | None:
+        """``R_01``: the gyro's rotation from ``t0`` to ``t1`` (less ``bias``, by default the bias
+        estimate), None where the IMU does not cover the step (yet). The last one is kept: a
+        tracked window asks for its step twice (the prediction, then the prior)."""
         ine = self.inertial
         if ine is None or t0_s is None or t1_s <= t0_s:
             return None
-        key = (t0_s, t1_s, self.gyro_bias.tobytes())
+        bias = self.gyro_bias if bias is None else bias
+        key = (t0_s, t1_s, bias.tobytes())
         if self._last_gyro is None or self._last_gyro[0] != key:
             if not ine.covers(t0_s, t1_s):
                 return None
-            self._last_gyro = (key, ine.rotation(t0_s, t1_s, self.gyro_bias))
+            self._last_gyro = (key, ine.rotation(t0_s, t1_s, bias))
         return self._last_gyro[1]
 
-    def _gyro_turn(self, t0_s: float | None, t1_s: float) -> tuple[np.ndarray, float] | None:
+    def _gyro_turn(self, t0_s: float | None, t1_s: float, bias: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, float] | None:
         """``(R_01, sigma)``: :meth:`_gyro` and its sigma where ``rotation_prior`` is on; else None."""
-        R = self._gyro(t0_s, t1_s) if self.inertial is not None and self.inertial.config.rotation_prior else None
+        R = self._gyro(t0_s, t1_s, bias) if self.inertial is not None and self.inertial.config.rotation_prior else None
         return None if R is None else (R, self.inertial.rotation_sigma(t0_s, t1_s))
 
     def _imu_pose(self, t_s: float) -> np.ndarray | None:
@@ -629,10 +635,12 @@ class Odometry:
         outliers = common[~rot_in & (parallax > 5 * max(np.median(parallax), 1.0))]
         T_rot = ref.T_wc.copy()
         T_rot[:3, :3] = self._ray_rotation(ids, uv, ref.T_wc[:3, :3] @ R_10.T)
-        turn = self._gyro_turn(self._t, t_s)
-        if turn is not None:  # the bearings' rotation absorbs any translation: the gyro's holds more
-            sigma = max(c.bundle.pixel_sigma / self.K[0, 0] / np.sqrt(max(int(rot_in.sum()), 1)),
-                        np.radians(c.rotation_only_sigma_deg))
+        # the bearings' rotation absorbs any translation: the gyro's holds more
+        sigma = max(c.bundle.pixel_sigma / self.K[0, 0] / np.sqrt(max(int(rot_in.sum()), 1)),
+                    np.radians(c.rotation_only_sigma_deg))
+        self._fit_gyro_bias(ref.t_s, t_s, R_10.T, sigma)
+        turn = self._gyro_turn(self._t, t_s, None if self.keyframes else self._rotation_bias)
+        if turn is not None:
             T_rot[:3, :3] = fuse_rotation(self._T[:3, :3] @ turn[0], turn[1], T_rot[:3, :3], sigma)
         made = None
         if float(np.median(parallax)) >= c.init_parallax_px:
@@ -660,6 +668,26 @@ class Odometry:
         self.counts[KEYFRAME] += 1
         return OdometryResult(self._T.copy(), KEYFRAME, kf1, int(inl.sum()), common[~inl], new_keyframe=kf1,
                               moved=tuple(k for k in moved if k != kf1) + (kf0,))
+
+    def _fit_gyro_bias(self, t_ref: float, t_s: float, R_01: np.ndarray, sigma: float) -> None:
+        """While the first map waits for parallax, the bearings' rotation ``R_01`` since the
+        reference (at ``t_ref``, held at ``sigma``) measures the gyro's bias over the span
+        (:class:`~.inertial.GyroBiasFit`, the last ``bias_fit_s`` of them, a prior of
+        ``rotation_rate_sigma``): a camera turning in place is otherwise left to the gyro, whose
+        bias it drifts with. The fit is taken once the wait has lasted ``bias_fit_min_s`` (a
+        translating camera's first windows, whose small translation the rotation absorbs, start
+        their map sooner), and not where it is over three times the prior (an orbit about the
+        scene). The map's start and tracking keep the gyro as it reads."""
+        ic = None if self.inertial is None else self.inertial.config
+        if ic is None or self.keyframes or not ic.fit_gyro_bias or not self.inertial.covers(t_ref, t_s) \
+                or t_s - t_ref < 1e-3:
+            return
+        self._bias_fit.add(t_ref, t_s, R_01, sigma)
+        self._bias_fit.forget_before(t_s - ic.bias_fit_s)
+        self._turning_since = t_ref if self._turning_since is None else self._turning_since
+        bias = self._bias_fit.solve()
+        if np.linalg.norm(bias) < 3.0 * ic.rotation_rate_sigma and t_s - self._turning_since >= ic.bias_fit_min_s:
+            self._rotation_bias = bias
 
     def _start_reference(self, frame: _Frame) -> None:
         self._ref, self._recent = frame, []
@@ -1418,11 +1446,13 @@ class Odometry:
         return Sim3(T[:3, :3], T[:3, 3] / unit_a, unit_b / unit_a)
 
     def summary(self) -> dict:
-        """Counts by status and, with an IMU, the initialisation and the last keyframe's bias."""
+        """Counts by status and, with an IMU, the initialisation and the last keyframe's bias (and
+        the gyro's bias fitted while the first map waited for parallax, ``bias_gyro_turning``)."""
         out: dict = {"counts": dict(self.counts), "rejected_bundles": self.rejected_bundles}
         if self.inertial is not None:
             last = self.keyframes.get(self._current)
             bias = None if last is None or last.bias is None else last.bias
             out["inertial"] = {"samples": len(self.inertial), "initialised": self.vi is not None, **(self.vi or {}),
-                               **({} if bias is None else {"bias_acc": bias[:3].tolist(), "bias_gyro": bias[3:].tolist()})}
+                               **({} if bias is None else {"bias_acc": bias[:3].tolist(), "bias_gyro": bias[3:].tolist()}),
+                               **({"bias_gyro_turning": self._rotation_bias.tolist()} if self._rotation_bias.any() else {})}
         return out

@@ -11,7 +11,7 @@ import pytest
 from event3r_stream.imu import ImuNoise, ImuSamples
 from event3r_stream.mapping.geometry import umeyama
 from event3r_stream.mapping.inertial import Inertial, InertialConfig, gravity_alignment, initialise, profile_minimum
-from event3r_stream.mapping.odometry import HELD, ROTATION, Odometry, OdometryConfig
+from event3r_stream.mapping.odometry import HELD, INIT, ROTATION, Odometry, OdometryConfig
 from event3r_stream.mapping.sim3 import so3_log
 
 import frontend_scenes as fs
@@ -461,3 +461,47 @@ def test_windows_between_two_keyframes_states_are_placed_by_the_imu():
     beyond = [(t + 1.0, T, I) for t, T, I in windows]  # 2.05-2.35 s: past the samples' end
     kept = place_windows(inertial, last, None, beyond)
     assert all(np.array_equal(a, T) for a, (_, T, _) in zip(kept, beyond))
+
+
+def _turning_in_place(duration: float, rate: np.ndarray, bias: np.ndarray):
+    """A camera turning in place at the constant body ``rate`` (rad/s) from the identity, its
+    pose at ``t`` and its IMU (gyro biased by ``bias``, the accelerometer reading gravity)."""
+    from event3r_stream.imu import GRAVITY_W
+    from event3r_stream.mapping.sim3 import so3_exp
+
+    def pose(t: float) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = so3_exp(rate * t)
+        return T
+
+    t = np.arange(0.0, duration, 1e-3)
+    acc = np.stack([pose(s)[:3, :3].T @ -GRAVITY_W for s in t])
+    return pose, ImuSamples(np.round(t * 1e6).astype(np.int64), acc, np.tile(rate + bias, (len(t), 1)))
+
+
+def test_a_camera_turning_in_place_fits_the_gyros_bias_to_the_bearings():
+    """A camera turning in place at 20 degrees a second, no map able to start (no translation),
+    its gyro 1.6 degrees a second off: with the bias fitted to the bearings' rotations (used once
+    the wait has lasted ``bias_fit_min_s``), the fit comes within 0.004 rad/s of the gyro's bias
+    (``summary``'s ``bias_gyro_turning``) and the rotation drifts under 0.2 degrees over the last
+    second; with the gyro's bias left unknown (``fit_gyro_bias = false``) it drifts with the
+    bias, over 1 degree."""
+    rate, bias = np.array([0.05, 0.34, 0.03]), np.array([0.012, -0.02, 0.015])
+    pose, samples = _turning_in_place(2.1, rate, bias)
+    X = fs.cloud(3000, seed=2, depth=(3.0, 8.0), half_width=9.0, half_height=4.0)
+    drift, fitted = {}, {}
+    for fit in (True, False):
+        rng = np.random.default_rng(5)
+        odo = Odometry(K, inertial=_inertial(samples, fit_gyro_bias=fit))
+        est = {}
+        for t in np.arange(0.05, 2.05, 0.05):
+            odo.add_imu(samples.window(int((t - 0.05) * 1e6), int(t * 1e6) + 1))
+            r = odo.step(t, *fs.tracks(pose(t), X, K, 320, 240, rng, 0.3))
+            assert r.status in (INIT, ROTATION), r.status
+            est[round(t, 2)] = r.T_wc[:3, :3]
+        a, b = 1.0, 2.0  # the last second: the rotation's change against the truth's
+        moved, true = est[a].T @ est[b], pose(a)[:3, :3].T @ pose(b)[:3, :3]
+        drift[fit] = float(np.degrees(np.linalg.norm(so3_log(moved.T @ true))))
+        fitted[fit] = np.array(odo.summary()["inertial"].get("bias_gyro_turning", np.zeros(3)))
+    assert np.abs(fitted[True] - bias).max() < 0.004 and not fitted[False].any(), fitted
+    assert drift[True] < 0.2 and drift[False] > 1.0, drift
