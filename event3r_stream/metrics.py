@@ -111,7 +111,7 @@ def align(ref_rows: np.ndarray, est_rows: np.ndarray, max_diff: float = 0.01, co
         try:
             S = umeyama(est.positions_xyz, ref.positions_xyz, with_scale=correct_scale)
             R, t, s = S.R, S.t, S.s
-            R, t = _turn_about_line(ref, est, R, t, s)
+            R, t = _turn_about_line(ref, est, R, t)
         except ValueError:
             R, s = np.eye(3), 1.0
             t = ref.positions_xyz.mean(axis=0) - est.positions_xyz.mean(axis=0)
@@ -122,7 +122,7 @@ def align(ref_rows: np.ndarray, est_rows: np.ndarray, max_diff: float = 0.01, co
     return ref, aligned, R, t, float(s)
 
 
-def _turn_about_line(ref, est, R: np.ndarray, t: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
+def _turn_about_line(ref, est, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The alignment ``p -> s R p + t`` of an estimate onto a reference on a line, turned about
     that line (through the reference's centroid) so that the aligned cameras' orientations
     agree best with the reference's (chordal least squares: the angle maximising

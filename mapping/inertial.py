@@ -247,9 +247,6 @@ class GyroBiasFit:
         self.prior_sigma = prior_sigma
         self._pairs: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, float]] = []  # (t1, R0, J, visual, sigma)
 
-    def __len__(self) -> int:
-        return len(self._pairs)
-
     def add(self, t0: float, t1: float, R_01: np.ndarray, sigma: float = 1.0) -> None:
         """A visual rotation ``R_01`` (the camera at ``t1`` in its frame at ``t0``)."""
         h = 1e-4
@@ -556,10 +553,10 @@ def place_windows(inertial: Inertial, start: NavPoint, end: NavPoint | None,
     X = partial(gtsam.symbol, "x")
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     held = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
-    velocity, poses = {0: start.velocity}, {0: start.T_wc}
-    for i, t in enumerate(stops[1:], 1):  # starting guesses: the IMU carried on from the keyframe
-        nav = inertial.preintegrate(stops[i - 1], t, start.bias).predict(
-            gtsam.NavState(gtsam.Pose3(poses[i - 1]), velocity[i - 1]), make_bias(start.bias))
+    velocity, poses, preintegrated = {0: start.velocity}, {0: start.T_wc}, {}
+    for i, t in enumerate(stops[1:], 1):  # starting guesses: the IMU carried on from the keyframe, on the
+        preintegrated[i - 1, i] = pim = inertial.preintegrate(stops[i - 1], t, start.bias)  # factors' integrals
+        nav = pim.predict(gtsam.NavState(gtsam.Pose3(poses[i - 1]), velocity[i - 1]), make_bias(start.bias))
         velocity[i], poses[i] = np.asarray(nav.velocity()), nav.pose().matrix()
     for i, (_, T, info) in enumerate(windows, 1):
         values.insert(X(i), gtsam.Pose3(poses[i]))
@@ -572,7 +569,8 @@ def place_windows(inertial: Inertial, start: NavPoint, end: NavPoint | None,
             velocity[i] = point.velocity
             fixed.add(i)
     terms = InertialTerms(inertial, ids, dict(zip(ids, stops)), velocity,
-                          {i: (end.bias if end is not None and i == ids[-1] else start.bias) for i in ids}, fixed)
+                          {i: (end.bias if end is not None and i == ids[-1] else start.bias) for i in ids}, fixed,
+                          preintegrated=preintegrated)
     terms.add_to(graph, values, X)
     try:
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()

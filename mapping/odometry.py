@@ -685,8 +685,10 @@ class Odometry:
         self._bias_fit.add(t_ref, t_s, R_01, sigma)
         self._bias_fit.forget_before(t_s - ic.bias_fit_s)
         self._turning_since = t_ref if self._turning_since is None else self._turning_since
+        if t_s - self._turning_since < ic.bias_fit_min_s:
+            return
         bias = self._bias_fit.solve()
-        if np.linalg.norm(bias) < 3.0 * ic.rotation_rate_sigma and t_s - self._turning_since >= ic.bias_fit_min_s:
+        if np.linalg.norm(bias) < 3.0 * ic.rotation_rate_sigma:
             self._rotation_bias = bias
 
     def _start_reference(self, frame: _Frame) -> None:

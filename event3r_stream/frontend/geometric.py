@@ -85,8 +85,9 @@ class GeometricConfig:
 
 @dataclass(frozen=True)
 class WindowFrames:
-    """What the encoder thread makes of a window for the tracker: its frame and, while the tracks
-    die fast and the events allow, the sub-frames that step to it from the last window's."""
+    """What the encoder thread makes of a window for the tracker: its frame and, where its events
+    fill them, the sub-frames that step to it from the last window's (tried while the tracks die
+    fast: :meth:`GeometricSource._track`)."""
 
     frame: np.ndarray  # (H, W) uint8
     steps: np.ndarray | None = None  # (n, H, W) uint8, the last at the window's centre
