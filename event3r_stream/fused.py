@@ -34,6 +34,7 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any, Iterable
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .camera import GridFit
 from .config import build, check_keys, subtable
@@ -43,7 +44,8 @@ from .frontend.weights import SourceWeights, WeightsConfig
 from .imu import ImuSamples
 from .mapping import densify
 from .mapping.fusion import FusionConfig, FusionMap
-from .mapping.odometry import HELD, KEYFRAME as ODO_KEYFRAME, LOST, TRACKED as ODO_TRACKED
+from .mapping.odometry import HELD, INIT, KEYFRAME as ODO_KEYFRAME, LOST, MERGED, RELOCALISED, TRACKED as ODO_TRACKED
+from .mapping.smoothing import WindowSteps
 from .mapping.posegraph import PoseGraph
 from .mapping.sim3 import Sim3
 from .pipeline import KEYFRAME, PREDICTED, RESET, TRACKED, WindowPose
@@ -51,6 +53,7 @@ from .poses import interpolate, tum_rows
 from .windowing import EventWindow
 
 MODES = ("geometric", "network", "both")
+PLACED = (INIT, ODO_KEYFRAME, ODO_TRACKED, RELOCALISED, MERGED)  # odometry statuses that measure a position
 
 
 @dataclass(frozen=True)
@@ -155,6 +158,8 @@ class FusedReconstruction:
         self._unanchored: list[tuple[int, float, np.ndarray | None]] = []  # windows before the first keyframes:
         # (index, t_s, T_wc by rotation; None when held: no events, no motion)
         self._placeable: dict[float, int] = {}  # t_s -> index of tracked windows the odometry may place again
+        inertial = geometric.odometry.inertial
+        self._steps = WindowSteps(inertial) if inertial is not None and inertial.config.smooth_windows else None
 
     # --- the loop ------------------------------------------------------------------------
 
@@ -171,6 +176,8 @@ class FusedReconstruction:
         if encoded.imu is not None:
             self.geo.add_imu(encoded.imu)
         r = self.geo.observe(t_s, encoded.frame)
+        if self._steps is not None:
+            self._steps.add(t_s, r.status in PLACED, self.geo.odometry.gyro_bias)
         moved: tuple[int, ...] = ()
         if r.aligned is not None:
             self._align(r.aligned)
@@ -422,6 +429,19 @@ class FusedReconstruction:
             self._densifier = None
         return self._replaced(self.geo.odometry.replace_windows(final=True))
 
+    def smoothed(self, rows: np.ndarray) -> np.ndarray:
+        """The run's trajectory ``rows`` (TUM, the windows' in order) with the windows' positions
+        smoothed with the IMU (:mod:`~.mapping.smoothing`) where the odometry never made its world
+        metric; else as they are. For the stream's end: the windows' final poses."""
+        odo = self.geo.odometry
+        if self._steps is None or odo.vi is not None or not len(rows):
+            return rows
+        out = np.array(rows, dtype=np.float64)
+        R_wc = Rotation.from_quat(out[:, 4:8]).as_matrix()
+        sigma = odo.inertial.config.smooth_position_sigma * odo.unit_depth
+        out[:, 1:4] = self._steps.smooth(out[:, 0], R_wc, out[:, 1:4], sigma)
+        return out
+
     def _place(self, moved: Iterable[int]) -> None:
         """The map's keyframes among ``moved`` re-fused at their optimised poses."""
         if moved and self.fmap is not None:
@@ -580,8 +600,10 @@ class FusedReconstruction:
         """What the run's summary reports about the sources: their counts, learned noise scales and
         the network's learned depth error."""
         odo = self.geo.odometry
-        sources = ["events"] + (["imu"] if odo.vi is not None else []) + (["network"] if self.net is not None else [])
+        smoothed = self._steps is not None and self._steps.smoothed > 0
+        sources = ["events"] + (["imu"] if odo.vi is not None or smoothed else []) + (["network"] if self.net is not None else [])
         return {"mode": self.config.mode, "sources": sources, "odometry": odo.summary(),
+                "smoothed_windows": 0 if self._steps is None else self._steps.smoothed,
                 "tracker": dict(self.geo.tracker.stats), "noise_scale": self.weights.summary(),
                 "network_depth_sigma": self._network_depth_sigma()}
 

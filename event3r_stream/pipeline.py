@@ -326,6 +326,10 @@ class Reconstruction:
         """The end of the stream: this loop defers nothing, and revises no window."""
         return ()
 
+    def smoothed(self, rows: np.ndarray) -> np.ndarray:
+        """The trajectory ``rows`` as they are: this loop reads no IMU."""
+        return rows
+
     # --- results ---------------------------------------------------------------------------
 
     def keyframe_states(self) -> list[tuple[int, float, Sim3, np.ndarray, np.ndarray]]:

@@ -163,6 +163,7 @@ class Runner:
         self.rows: list[np.ndarray] = []
         self.poses: list[WindowPose] = []  # as streamed; the files place them on the final keyframes
         self._finish_revised: tuple[tuple[int, int, np.ndarray], ...] = ()  # windows the end placed again
+        self._final_rows: np.ndarray | None = None  # the trajectory once the end placed (and smoothed) it
         self.latency_ms: list[float] = []  # window queued -> its pose out
         self.compute_ms: list[float] = []  # voxelization + encoding + reconstruction step
         self.lock = threading.Lock()  # guards the reconstruction against zenoh's query threads
@@ -240,6 +241,7 @@ class Runner:
                 with self.lock:  # the reconstruction's deferred work (the last keyframe's pointmap) in
                     self._finish_revised = self.recon.finish()
                     self._depth_cache.clear()  # the end refines keyframes that no window reported moved
+                    self._final_rows = self.recon.smoothed(self._anchored_rows())
                 summary = self.flush()
                 if self.publisher is not None:
                     self._publish_delta()  # the map's last changes (deltas go out every delta_every windows)
@@ -328,8 +330,10 @@ class Runner:
             return self._anchored_rows()
 
     def _anchored_rows(self) -> np.ndarray:
-        """The trajectory, each anchored window placed on its keyframe's current optimised pose
-        (caller holds the lock)."""
+        """The trajectory, each anchored window placed on its keyframe's current optimised pose,
+        or the final one once the stream ended (caller holds the lock)."""
+        if self._final_rows is not None:
+            return self._final_rows
         rows = np.array(self.rows, dtype=np.float64).reshape(-1, 8)
         anchors = window_anchors(self.poses, self._finish_revised)
         return placed_rows(rows, anchors, self.recon.keyframe_poses()) if anchors else rows

@@ -77,6 +77,11 @@ class InertialConfig:
     loose_velocity_sigma: float = 10.0  # a velocity no IMU factor reaches (m/s)
     rotation_prior: bool = True  # the gyro's turn as a prior on PnP's rotation and, before the initialisation, the keyframes'
     rotation_rate_sigma: float = 0.02  # ... its sigma per second of the turn (rad/s: an unknown bias of that size)
+    smooth_windows: bool = True  # without the initialisation, the end smooths the windows' positions with the IMU
+    smooth_position_sigma: float = 0.01  # ... a visually placed window's position error there, in scene depths
+    smooth_max_span_s: float = 10.0  # ... over stretches this long at most (one scale, gravity and bias each)
+    smooth_min_windows: int = 10  # ... holding at least this many visually placed windows
+    smooth_max_scale_error: float = 0.5  # ... whose scale's standard error is under this share
     fit_gyro_bias: bool = True  # before the initialisation, the gyro bias fitted to the bearings' rotations while a
     bias_fit_s: float = 2.0  # map waits for parallax (a prior of rotation_rate_sigma), over this many seconds of them,
     bias_fit_min_s: float = 0.5  # used once the wait has lasted this long (a translating camera starts its map sooner)
@@ -140,8 +145,9 @@ class Inertial:
             return False
         i0 = max(int(np.searchsorted(s.t, t0, side="right")) - 1, 0)
         i1 = int(np.searchsorted(s.t, t1, side="left"))
-        t = np.clip(s.t[i0:i1 + 1], t0, t1)
-        return bool(len(t) and np.diff(np.concatenate([[t0], t, [t1]])).max() <= self.config.max_gap_s * 1e6)
+        t = s.t[i0:i1]  # from the sample held at t0, unclipped: a span inside a gap is not covered
+        edges = np.concatenate([[min(t0, t[0]) if len(t) else t0], t, [t1]])
+        return bool(np.diff(edges).max() <= self.config.max_gap_s * 1e6)
 
     def stationary(self, t0_s: float, t1_s: float, gyro_bias: np.ndarray) -> bool:
         """True when the samples of ``[t0, t1]`` say the sensor is at rest: the gyro (less its
@@ -278,7 +284,7 @@ class GyroBiasFit:
         return bg
 
 
-def _tangent_basis(g: np.ndarray) -> np.ndarray:
+def tangent_basis(g: np.ndarray) -> np.ndarray:
     a = g / np.linalg.norm(g)
     tmp = np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 0, 1.0])
     b1 = np.cross(a, tmp)
@@ -391,9 +397,9 @@ def initialise(inertial: Inertial, ids: list[int], times: list[float], T_wc: lis
         bias = np.concatenate([ba, bg])
         if it:  # about the bias found (the first pass reuses the zero-bias preintegration)
             pims = [inertial.preintegrate(t0, t1, bias) for t0, t1 in zip(times[:-1], times[1:])]
-        jac = [_acc_jacobian(pim, bias) for pim in pims]
+        jac = [acc_jacobian(pim, bias) for pim in pims]
         g0 = GRAVITY * g / np.linalg.norm(g)
-        B = _tangent_basis(g0)
+        B = tangent_basis(g0)
         x, s_sigma = _solve(pims, centres, R_wc, g0, B, jac, (ba, c.bias_acc_sigma),
                             (c.init_position_sigma, c.init_velocity_sigma))
         g, s, ba = g0 + B @ x[3 * n:3 * n + 2], x[3 * n + 2], ba + x[3 * n + 3:]
@@ -450,7 +456,7 @@ def _spaced(times: list[float], gap: float) -> list[int]:
     return keep
 
 
-def _acc_jacobian(pim: gtsam.PreintegratedCombinedMeasurements, bias: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def acc_jacobian(pim: gtsam.PreintegratedCombinedMeasurements, bias: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """d(delta p)/d(b_a) and d(delta v)/d(b_a) of the preintegration (3x3 each): gtsam's
     prediction from the identity state differentiated in the bias, its tangent (in the predicted
     body frame) turned back by delta R."""

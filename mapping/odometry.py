@@ -910,6 +910,12 @@ class Odometry:
         return OdometryResult(T.copy(), LOST, self._current, 0, np.zeros(0, np.int64))
 
     @property
+    def unit_depth(self) -> float:
+        """The scene depth the world's unit stands for (world units): the first map's median
+        landmark depth, kept through restarts (``restart_pull``) and metric starts."""
+        return self._unit_depth
+
+    @property
     def relocalising(self) -> bool:
         """A map was lost and no new one has started yet: :meth:`relocalise` may place the window."""
         return self._ref is not None and bool(self.keyframes)

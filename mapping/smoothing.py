@@ -1,0 +1,219 @@
+"""Window positions smoothed with the IMU where the visual-inertial start never came.
+
+Without that start (too short a map, too little excitation for the scale's gate), the IMU only
+turns the windows; their positions are PnP's and the keyframes', whose errors are those of a
+monocular map: a few millimetres to centimetres per window at metres of depth, and shake under a
+pixel of parallax not seen at all. Yet between windows 50 ms apart the accelerometer measures
+the motion finely, once gravity, the velocities, the accelerometer's bias and the visual map's
+scale are known, and the windows' visual positions over a few seconds measure those.
+
+So at the stream's end, with the windows' rotations held, one linear least-squares solve over
+each stretch of the trajectory (at most ``smooth_max_span_s``, cut at IMU gaps) takes, in a
+metric frame turned like the visual world:
+
+* unknowns: each window's position ``p_i`` and velocity ``v_i``, gravity ``g`` (free in a first
+  pass, then on the sphere ``|g| = 9.81`` in its tangent), the visual scale ``s`` and the
+  accelerometer's bias ``b`` (prior ``bias_acc_sigma``);
+* each IMU step between windows (preintegrated, its noise from the preintegration's covariance)::
+
+      p_j = p_i + v_i dt + g dt^2 / 2 + R_i (dp_ij + Jp b)
+      v_j = v_i + g dt + R_i (dv_ij + Jv b)
+
+* each window the visual odometry placed (PnP, a keyframe, the map's start) ``p_i = s c_i``, at
+  ``smooth_position_sigma`` scene depths: loose, because the visual errors are a drift, correlated
+  over many windows, not a white noise (the residuals' own spread, about a third of it, is tried
+  in EVALUATION.md and follows the visual drift again).
+
+The windows' positions become ``p_i / s`` (the visual world's unit is kept): the visual map for
+the slow motion, the IMU for the fast. A stretch whose scale is not measured (a camera that does
+not accelerate: any scale explains its IMU; its standard error over ``smooth_max_scale_error``)
+or whose free gravity is off by over ``max_gravity_error`` keeps its positions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sparse
+import scipy.sparse.linalg as sparse_linalg
+
+from ..imu import GRAVITY
+from .inertial import Inertial, InertialConfig, acc_jacobian, tangent_basis
+
+
+@dataclass(frozen=True)
+class ImuStep:
+    """The IMU between two windows, preintegrated at a zero accelerometer bias: the position and
+    velocity increments in the first window's camera frame, their derivatives in that bias, and
+    their sigmas."""
+
+    dt: float
+    dp: np.ndarray
+    dv: np.ndarray
+    Jp: np.ndarray
+    Jv: np.ndarray
+    sigma_p: float
+    sigma_v: float
+
+
+def imu_step(inertial: Inertial, t0_s: float, t1_s: float, gyro_bias: np.ndarray) -> ImuStep | None:
+    """:class:`ImuStep` from ``t0_s`` to ``t1_s`` (None where the IMU does not cover it)."""
+    if t1_s <= t0_s or not inertial.covers(t0_s, t1_s):
+        return None
+    bias = np.concatenate([np.zeros(3), gyro_bias])
+    pim = inertial.preintegrate(t0_s, t1_s, bias)
+    Jp, Jv = acc_jacobian(pim, bias)
+    cov = np.diag(pim.preintMeasCov())  # rotation, position, velocity, then the biases'
+    floor = 1e-4  # the integration's own error (m, m/s): a sample's hold against the true motion
+    return ImuStep(pim.deltaTij(), np.asarray(pim.deltaPij()), np.asarray(pim.deltaVij()), Jp, Jv,
+                   float(np.sqrt(cov[3:6].mean())) + floor, float(np.sqrt(cov[6:9].mean())) + floor)
+
+
+class WindowSteps:
+    """The windows of a run as the IMU saw them: each window's time, whether the visual odometry
+    measured its position, and the IMU step from the window before (kept as it comes: the IMU's
+    buffer forgets old samples, a step's dozen numbers stay)."""
+
+    def __init__(self, inertial: Inertial):
+        self.inertial = inertial
+        self.times: list[float] = []
+        self.measured: list[bool] = []
+        self.steps: list[ImuStep | None] = []  # steps[i]: from window i - 1 to i (None first, or at a gap)
+        self.smoothed = 0  # windows whose positions :meth:`smooth` set
+
+    def add(self, t_s: float, measured: bool, gyro_bias: np.ndarray) -> None:
+        previous = self.times[-1] if self.times else None
+        self.steps.append(None if previous is None else imu_step(self.inertial, previous, t_s, gyro_bias))
+        self.times.append(t_s)
+        self.measured.append(measured)
+
+    def smooth(self, t_s: np.ndarray, R_wc: np.ndarray, centres: np.ndarray, sigma: float) -> np.ndarray:
+        """The positions of the windows at ``t_s`` (with rotations ``R_wc`` (N, 3, 3) and
+        positions ``centres`` (N, 3), in the world's unit) smoothed with the IMU, each stretch
+        by :func:`smooth_positions` (``sigma``: a measured position's error, world units).
+        Windows not added here keep theirs; :attr:`smoothed` counts those it set."""
+        out = np.array(centres, dtype=np.float64)
+        self.smoothed = 0
+        row = {t: i for i, t in enumerate(np.asarray(t_s, dtype=np.float64).tolist())}
+        rows = [row.get(t) for t in self.times]
+        joined = [i > 0 and step is not None and rows[i] is not None and rows[i - 1] is not None
+                  for i, step in enumerate(self.steps)]
+        cfg = self.inertial.config
+        for piece in _stretches(self.times, joined, cfg.smooth_max_span_s):
+            if len(piece) < 2:
+                continue
+            r = [rows[i] for i in piece]
+            steps = [self.steps[i] for i in piece[1:]]
+            found = smooth_positions(R_wc[r], out[r], np.array([self.measured[i] for i in piece]), steps, sigma, cfg)
+            if found is not None:
+                out[r] = found
+                self.smoothed += len(r)
+        return out
+
+
+def _stretches(times: list[float], joined: list[bool], max_span_s: float) -> list[list[int]]:
+    """Runs of consecutive windows, each ``joined`` to the one before (by an IMU step), each run
+    at most ``max_span_s`` long."""
+    out: list[list[int]] = []
+    for i, t in enumerate(times):
+        if out and joined[i] and t - times[out[-1][0]] <= max_span_s:
+            out[-1].append(i)
+        else:
+            out.append([i])
+    return out
+
+
+class _Rows:
+    """A sparse least-squares system built row by row (each row weighted by 1 / sigma)."""
+
+    def __init__(self, unknowns: int):
+        self.n = unknowns
+        self.rows: list[int] = []
+        self.cols: list[int] = []
+        self.vals: list[float] = []
+        self.rhs: list[float] = []
+
+    def add(self, entries: list[tuple[int, float]], rhs: float, sigma: float) -> None:
+        r = len(self.rhs)
+        for c, v in entries:
+            self.rows.append(r)
+            self.cols.append(c)
+            self.vals.append(v / sigma)
+        self.rhs.append(rhs / sigma)
+
+    def solve(self, of: int) -> tuple[np.ndarray, float]:
+        """The least-squares solution and the standard error of unknown ``of`` (the stated
+        sigmas inflated by the fit's own residual, where it is larger)."""
+        A = sparse.csr_matrix((self.vals, (self.rows, self.cols)), shape=(len(self.rhs), self.n))
+        b = np.asarray(self.rhs)
+        norms = np.sqrt(np.asarray(A.multiply(A).sum(axis=0))).ravel()
+        norms = np.maximum(norms, 1e-12)
+        As = A @ sparse.diags(1.0 / norms)
+        lu = sparse_linalg.splu((As.T @ As).tocsc())
+        x = lu.solve(As.T @ b) / norms
+        e = np.zeros(self.n)
+        e[of] = 1.0
+        variance = lu.solve(e)[of] / norms[of] ** 2
+        dof = max(A.shape[0] - A.shape[1], 1)
+        chi2 = float(np.sum((A @ x - b) ** 2)) / dof
+        return x, float(np.sqrt(max(chi2, 1.0) * max(variance, 0.0)))
+
+
+def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, steps: list[ImuStep],
+                     sigma: float, config: InertialConfig = InertialConfig()) -> np.ndarray | None:
+    """One stretch's window positions (see the module docstring): ``R_wc`` (N, 3, 3) and
+    ``centres`` (N, 3) of its windows, ``measured`` (N,) those the visual odometry placed,
+    ``steps[i]`` the IMU from window ``i`` to ``i + 1``; ``sigma``: a measured position's error
+    (world units). None where the stretch does not measure its scale or gravity."""
+    n = len(centres)
+    if measured.sum() < config.smooth_min_windows:
+        return None
+    origin = centres[measured].mean(axis=0)
+    c = centres - origin
+    g = None
+    s, x = 1.0, None
+    for _ in range(3):  # gravity free, then twice on the sphere about the last direction
+        ng = 3 if g is None else 2
+        ig, i_s, ib = 6 * n, 6 * n + ng, 6 * n + ng + 1
+        basis = None if g is None else tangent_basis(g)
+        system = _Rows(ib + 3)
+        for i, st in enumerate(steps):
+            dp, dv = R_wc[i] @ st.dp, R_wc[i] @ st.dv
+            Jp, Jv = R_wc[i] @ st.Jp, R_wc[i] @ st.Jv
+            Gp, Gv = -0.5 * st.dt ** 2 * np.eye(3), -st.dt * np.eye(3)
+            for a in range(3):
+                p_row = [(6 * (i + 1) + a, 1.0), (6 * i + a, -1.0), (6 * i + 3 + a, -st.dt)]
+                v_row = [(6 * (i + 1) + 3 + a, 1.0), (6 * i + 3 + a, -1.0)]
+                p_row += [(ib + k, -Jp[a, k]) for k in range(3)]
+                v_row += [(ib + k, -Jv[a, k]) for k in range(3)]
+                p_rhs, v_rhs = dp[a], dv[a]
+                if g is None:
+                    p_row.append((ig + a, Gp[a, a]))
+                    v_row.append((ig + a, Gv[a, a]))
+                else:  # g = g0 + basis @ dg
+                    p_rhs -= Gp[a, a] * g[a]
+                    v_rhs -= Gv[a, a] * g[a]
+                    p_row += [(ig + k, Gp[a, a] * basis[a, k]) for k in range(2)]
+                    v_row += [(ig + k, Gv[a, a] * basis[a, k]) for k in range(2)]
+                system.add(p_row, p_rhs, st.sigma_p)
+                system.add(v_row, v_rhs, st.sigma_v)
+        for i in np.flatnonzero(measured):
+            for a in range(3):
+                system.add([(6 * i + a, 1.0), (i_s, -c[i, a])], 0.0, s * sigma)
+        for k in range(3):
+            system.add([(ib + k, 1.0)], 0.0, config.bias_acc_sigma)
+        x, s_error = system.solve(i_s)
+        s = float(x[i_s])
+        if not (s > 0 and np.isfinite(s)):
+            return None
+        if g is None:
+            g = x[ig:ig + 3]
+            if abs(float(np.linalg.norm(g)) / GRAVITY - 1.0) > config.max_gravity_error:
+                return None
+        else:
+            g = g + basis @ x[ig:ig + 2]
+        g = GRAVITY * g / np.linalg.norm(g)
+    if s_error > config.smooth_max_scale_error * s:
+        return None
+    return x[:6 * n].reshape(n, 6)[:, :3] / s + origin

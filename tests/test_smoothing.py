@@ -1,0 +1,141 @@
+"""Window positions smoothed with the IMU where the visual-inertial start never came (real gtsam
+preintegration, the analytic motion of ``inertial_motion``)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from event3r_stream.cli import main
+from event3r_stream.evaluation import evaluate_run
+from event3r_stream.imu import GRAVITY_W, ImuNoise, ImuSamples
+from event3r_stream.mapping.inertial import Inertial, InertialConfig
+from event3r_stream.io import open_recording
+from event3r_stream.mapping.smoothing import WindowSteps, imu_step, smooth_positions
+from event3r_stream.sim.catalogue import lookup
+from event3r_stream.sim.sequence import simulate_file
+
+import frontend_scenes as fs
+import inertial_motion as motion
+
+BIAS = np.array([0.05, -0.03, 0.08, 0.0, 0.0, 0.0])
+SCALE = 2.5  # metres per unit of the visual world
+TIMES = np.arange(0.05, 3.0, 0.05)
+
+
+def _inertial(samples: ImuSamples) -> Inertial:
+    inertial = Inertial()
+    inertial.add(samples)
+    return inertial
+
+
+def _visual(truth: np.ndarray, walk: float, seed: int = 0) -> np.ndarray:
+    """The true positions in the visual world's unit, with a monocular map's drift: a random walk
+    of ``walk`` metres a window."""
+    rng = np.random.default_rng(seed)
+    drift = np.cumsum(rng.normal(scale=walk, size=truth.shape), axis=0)
+    return (truth + drift) / SCALE
+
+
+def _steps(inertial: Inertial, times: np.ndarray) -> list:
+    return [imu_step(inertial, a, b, np.zeros(3)) for a, b in zip(times[:-1], times[1:])]
+
+
+def _error(positions: np.ndarray, truth: np.ndarray) -> float:
+    T = np.tile(np.eye(4), (len(truth), 1, 1))
+    E, G = T.copy(), T.copy()
+    E[:, :3, 3], G[:, :3, 3] = positions, truth
+    return fs.ate(G, E)["ate_rmse"]
+
+
+def test_the_imu_gives_back_the_motion_that_the_visual_positions_drift_from():
+    """A visual trajectory drifting 3 mm a window at random (in metres) and missing its positions
+    for half a second (windows placed by rotation alone keep the last one): with the IMU's
+    steps, the positions come within a third of the drift's error."""
+    poses = np.stack([motion.pose(t) for t in TIMES])
+    truth = poses[:, :3, 3]
+    visual = _visual(truth, 0.003)
+    measured = np.ones(len(TIMES), bool)
+    lost = (TIMES >= 1.2) & (TIMES < 1.7)
+    measured[lost] = False
+    visual[lost] = visual[np.flatnonzero(lost)[0] - 1]
+    inertial = _inertial(motion.imu(3.1, bias=BIAS, noise=ImuNoise(), seed=2))
+    smoothed = smooth_positions(poses[:, :3, :3], visual, measured, _steps(inertial, TIMES), 0.01)
+    assert smoothed is not None
+    before, after = _error(visual, truth), _error(smoothed, truth)
+    assert after < before / 3, (before, after)
+
+
+def test_a_camera_that_does_not_accelerate_keeps_its_positions():
+    """At constant velocity any scale explains the IMU: the stretch's scale is not measured, so
+    the visual positions stay (the street's slider)."""
+    R = motion.BASE
+    v = np.array([0.4, 0.1, 0.0])
+    t = np.arange(0.0, 3.1, 0.001)
+    rng = np.random.default_rng(0)
+    noise = ImuNoise()
+    acc = np.tile(R.T @ -GRAVITY_W, (len(t), 1)) + rng.normal(size=(len(t), 3)) * noise.accelerometer_noise_density * 31.6
+    gyro = rng.normal(size=(len(t), 3)) * noise.gyroscope_noise_density * 31.6
+    inertial = _inertial(ImuSamples(np.round(t * 1e6).astype(np.int64), acc, gyro))
+    truth = TIMES[:, None] * v
+    visual = _visual(truth, 0.002)
+    out = smooth_positions(np.tile(R, (len(TIMES), 1, 1)), visual, np.ones(len(TIMES), bool),
+                           _steps(inertial, TIMES), 0.01)
+    assert out is None
+
+
+def test_a_stretch_with_too_few_visual_positions_is_left_as_it_is():
+    poses = np.stack([motion.pose(t) for t in TIMES])
+    inertial = _inertial(motion.imu(3.1))
+    measured = np.zeros(len(TIMES), bool)
+    measured[:InertialConfig().smooth_min_windows - 1] = True
+    out = smooth_positions(poses[:, :3, :3], poses[:, :3, 3] / SCALE, measured, _steps(inertial, TIMES), 0.01)
+    assert out is None
+
+
+def test_window_steps_solve_each_stretch_between_imu_gaps_alone():
+    """A 0.3 s gap in the samples cuts the run in two stretches, each solved on its own; a window
+    the steps never saw keeps its position."""
+    samples = motion.imu(3.1, bias=BIAS, noise=ImuNoise(), seed=3)
+    keep = (samples.t < 1_400_000) | (samples.t > 1_700_000)
+    steps = WindowSteps(_inertial(ImuSamples(samples.t[keep], samples.acc[keep], samples.gyro[keep])))
+    for t in TIMES:
+        steps.add(float(t), True, np.zeros(3))
+    assert [s is None for s in steps.steps].count(True) > 1  # the first window, and the gap's
+    poses = np.stack([motion.pose(t) for t in TIMES])
+    truth = poses[:, :3, 3]
+    visual = _visual(truth, 0.003, seed=4)
+    extra = np.array([3.5])  # a window after the last one added
+    t_s = np.concatenate([TIMES, extra])
+    R = np.concatenate([poses[:, :3, :3], motion.pose(3.5)[None, :3, :3]])
+    centres = np.concatenate([visual, [[9.0, 9.0, 9.0]]])
+    out = steps.smooth(t_s, R, centres, 0.01)
+    inside = (TIMES > 1.42) & (TIMES < 1.72)  # no step reaches these from the window before
+    np.testing.assert_array_equal(out[-1], centres[-1])
+    np.testing.assert_array_equal(out[:-1][inside], visual[inside])
+    assert steps.smoothed == len(TIMES) - inside.sum()
+    for part in (TIMES < 1.42, TIMES > 1.72):
+        assert _error(out[:-1][part], truth[part]) < 0.8 * _error(visual[part], truth[part])
+
+
+@pytest.mark.slow
+def test_a_run_that_never_starts_metric_follows_the_truth_closer_smoothed(tmp_path):
+    """1.5 s of the dim room, whose visual-inertial start is never taken: the default run writes
+    the IMU-smoothed positions, closer to the truth than the same run with the smoothing off."""
+    path = tmp_path / "lowlight.h5"
+    simulate_file(lookup("val_lowlight_room", duration=1.5), path, progress=False)
+    off = tmp_path / "off.toml"
+    off.write_text('extends = "default"\n[frontend.inertial]\nsmooth_windows = false\n')
+    ate = {}
+    for name, extra in (("on", []), ("off", ["--config", str(off)])):
+        out = tmp_path / name
+        assert main(["run", str(path), "--out", str(out), "--no-zenoh", *extra]) == 0
+        frontend = json.loads((out / "summary.json").read_text())["frontend"]
+        assert frontend["odometry"]["inertial"]["initialised"] is False
+        assert (frontend["smoothed_windows"] > 0) == (name == "on")
+        assert ("imu" in frontend["sources"]) == (name == "on")
+        with open_recording(path) as rec:
+            ate[name] = evaluate_run(out, rec)["trajectory"]["ate_rmse"]
+    assert ate["on"] < 0.85 * ate["off"], ate
