@@ -176,7 +176,7 @@ class FusedReconstruction:
         if encoded.imu is not None:
             self.geo.add_imu(encoded.imu)
         r = self.geo.observe(t_s, encoded.frame)
-        if self._steps is not None:
+        if self._steps is not None and self.geo.odometry.vi is None:  # a metric world smooths nothing
             self._steps.add(t_s, r.status in PLACED, self.geo.odometry.gyro_bias)
         moved: tuple[int, ...] = ()
         if r.aligned is not None:
