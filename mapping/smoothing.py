@@ -203,7 +203,10 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
                 system.add([(6 * i + a, 1.0), (i_s, -c[i, a])], 0.0, s * sigma)
         for k in range(3):
             system.add([(ib + k, 1.0)], 0.0, config.bias_acc_sigma)
-        x, s_error = system.solve(i_s)
+        try:
+            x, s_error = system.solve(i_s)
+        except RuntimeError:  # singular: nothing measures the scale (placed windows that did not move)
+            return None
         s = float(x[i_s])
         if not (s > 0 and np.isfinite(s)):
             return None

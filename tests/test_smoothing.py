@@ -86,6 +86,15 @@ def test_a_camera_that_does_not_accelerate_keeps_its_positions():
     assert out is None
 
 
+def test_placed_windows_that_did_not_move_leave_the_scale_unmeasured():
+    """Every placed window at the same visual position (a camera held still, or a map's unit
+    collapsed): no scale to solve for, the positions stay, and nothing raises."""
+    poses = np.stack([motion.pose(t) for t in TIMES])
+    inertial = _inertial(motion.imu(3.1))
+    still = np.zeros((len(TIMES), 3))
+    assert smooth_positions(poses[:, :3, :3], still, np.ones(len(TIMES), bool), _steps(inertial, TIMES), 0.01) is None
+
+
 def test_a_stretch_with_too_few_visual_positions_is_left_as_it_is():
     poses = np.stack([motion.pose(t) for t in TIMES])
     inertial = _inertial(motion.imu(3.1))
