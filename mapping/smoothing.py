@@ -171,38 +171,10 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
         return None
     origin = centres[measured].mean(axis=0)
     c = centres - origin
-    g = None
-    s, x = 1.0, None
+    g: np.ndarray | None = None
+    s = 1.0
     for _ in range(3):  # gravity free, then twice on the sphere about the last direction
-        ng = 3 if g is None else 2
-        ig, i_s, ib = 6 * n, 6 * n + ng, 6 * n + ng + 1
-        basis = None if g is None else tangent_basis(g)
-        system = _Rows(ib + 3)
-        for i, st in enumerate(steps):
-            dp, dv = R_wc[i] @ st.dp, R_wc[i] @ st.dv
-            Jp, Jv = R_wc[i] @ st.Jp, R_wc[i] @ st.Jv
-            Gp, Gv = -0.5 * st.dt ** 2 * np.eye(3), -st.dt * np.eye(3)
-            for a in range(3):
-                p_row = [(6 * (i + 1) + a, 1.0), (6 * i + a, -1.0), (6 * i + 3 + a, -st.dt)]
-                v_row = [(6 * (i + 1) + 3 + a, 1.0), (6 * i + 3 + a, -1.0)]
-                p_row += [(ib + k, -Jp[a, k]) for k in range(3)]
-                v_row += [(ib + k, -Jv[a, k]) for k in range(3)]
-                p_rhs, v_rhs = dp[a], dv[a]
-                if g is None:
-                    p_row.append((ig + a, Gp[a, a]))
-                    v_row.append((ig + a, Gv[a, a]))
-                else:  # g = g0 + basis @ dg
-                    p_rhs -= Gp[a, a] * g[a]
-                    v_rhs -= Gv[a, a] * g[a]
-                    p_row += [(ig + k, Gp[a, a] * basis[a, k]) for k in range(2)]
-                    v_row += [(ig + k, Gv[a, a] * basis[a, k]) for k in range(2)]
-                system.add(p_row, p_rhs, st.sigma_p)
-                system.add(v_row, v_rhs, st.sigma_v)
-        for i in np.flatnonzero(measured):
-            for a in range(3):
-                system.add([(6 * i + a, 1.0), (i_s, -c[i, a])], 0.0, s * sigma)
-        for k in range(3):
-            system.add([(ib + k, 1.0)], 0.0, config.bias_acc_sigma)
+        system, i_s = _equations(R_wc, c, measured, steps, g, s * sigma, config.bias_acc_sigma)
         try:
             x, s_error = system.solve(i_s)
         except RuntimeError:  # singular: nothing measures the scale (placed windows that did not move)
@@ -211,12 +183,50 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
         if not (s > 0 and np.isfinite(s)):
             return None
         if g is None:
-            g = x[ig:ig + 3]
+            g = x[6 * n:6 * n + 3]
             if abs(float(np.linalg.norm(g)) / GRAVITY - 1.0) > config.max_gravity_error:
                 return None
         else:
-            g = g + basis @ x[ig:ig + 2]
+            g = g + tangent_basis(g) @ x[6 * n:6 * n + 2]
         g = GRAVITY * g / np.linalg.norm(g)
     if s_error > config.smooth_max_scale_error * s:
         return None
     return x[:6 * n].reshape(n, 6)[:, :3] / s + origin
+
+
+def _equations(R_wc: np.ndarray, c: np.ndarray, measured: np.ndarray, steps: list[ImuStep],
+               g: np.ndarray | None, sigma: float, bias_sigma: float) -> tuple[_Rows, int]:
+    """The stretch's system and the index of its scale: unknowns ``[p_0, v_0, .. p_n, v_n]``,
+    then gravity (3, free, where ``g`` is None; else 2, its tangent about ``g``), the scale and
+    the accelerometer's bias (3, prior ``bias_sigma``); ``sigma``: a placed position's (metric)."""
+    n = len(c)
+    ng = 3 if g is None else 2
+    ig, i_s, ib = 6 * n, 6 * n + ng, 6 * n + ng + 1
+    basis = None if g is None else tangent_basis(g)
+    system = _Rows(ib + 3)
+    for i, st in enumerate(steps):
+        dp, dv = R_wc[i] @ st.dp, R_wc[i] @ st.dv
+        Jp, Jv = R_wc[i] @ st.Jp, R_wc[i] @ st.Jv
+        Gp, Gv = -0.5 * st.dt ** 2, -st.dt  # gravity's share of the position and velocity steps
+        for a in range(3):
+            p_row = [(6 * (i + 1) + a, 1.0), (6 * i + a, -1.0), (6 * i + 3 + a, -st.dt)]
+            v_row = [(6 * (i + 1) + 3 + a, 1.0), (6 * i + 3 + a, -1.0)]
+            p_row += [(ib + k, -Jp[a, k]) for k in range(3)]
+            v_row += [(ib + k, -Jv[a, k]) for k in range(3)]
+            p_rhs, v_rhs = dp[a], dv[a]
+            if g is None:
+                p_row.append((ig + a, Gp))
+                v_row.append((ig + a, Gv))
+            else:  # g = g0 + basis @ dg
+                p_rhs -= Gp * g[a]
+                v_rhs -= Gv * g[a]
+                p_row += [(ig + k, Gp * basis[a, k]) for k in range(2)]
+                v_row += [(ig + k, Gv * basis[a, k]) for k in range(2)]
+            system.add(p_row, p_rhs, st.sigma_p)
+            system.add(v_row, v_rhs, st.sigma_v)
+    for i in np.flatnonzero(measured):
+        for a in range(3):
+            system.add([(6 * i + a, 1.0), (i_s, -c[i, a])], 0.0, sigma)
+    for k in range(3):
+        system.add([(ib + k, 1.0)], 0.0, bias_sigma)
+    return system, i_s
