@@ -45,9 +45,9 @@ from .imu import ImuSamples
 from .mapping import densify
 from .mapping.fusion import FusionConfig, FusionMap
 from .mapping.odometry import HELD, INIT, KEYFRAME as ODO_KEYFRAME, LOST, MERGED, RELOCALISED, TRACKED as ODO_TRACKED
-from .mapping.smoothing import WindowSteps
 from .mapping.posegraph import PoseGraph
 from .mapping.sim3 import Sim3
+from .mapping.smoothing import WindowSteps
 from .pipeline import KEYFRAME, PREDICTED, RESET, TRACKED, WindowPose
 from .poses import interpolate, tum_rows
 from .windowing import EventWindow
@@ -601,7 +601,8 @@ class FusedReconstruction:
         the network's learned depth error."""
         odo = self.geo.odometry
         smoothed = self._steps is not None and self._steps.smoothed > 0
-        sources = ["events"] + (["imu"] if odo.vi is not None or smoothed else []) + (["network"] if self.net is not None else [])
+        sources = (["events"] + (["imu"] if odo.vi is not None or smoothed else [])
+                   + (["network"] if self.net is not None else []))
         return {"mode": self.config.mode, "sources": sources, "odometry": odo.summary(),
                 "smoothed_windows": 0 if self._steps is None else self._steps.smoothed,
                 "tracker": dict(self.geo.tracker.stats), "noise_scale": self.weights.summary(),

@@ -27,9 +27,10 @@ metric frame turned like the visual world:
 The windows' positions become ``p_i / s`` (the visual world's unit is kept): the visual map for
 the slow motion, the IMU for the fast. Stretches are solved apart (one scale, gravity and bias
 each), so where one ends the next may start off by under the visual sigma (4 mm at 1 cm on the
-tests' analytic motion, where a window's own step is 1 mm at most). A stretch whose scale is not measured (a camera that does
-not accelerate: any scale explains its IMU; its standard error over ``smooth_max_scale_error``)
-or whose free gravity is off by over ``max_gravity_error`` keeps its positions.
+tests' analytic motion, where a window's own step is 1 mm at most). A stretch whose scale is not
+measured (a camera that does not accelerate: any scale explains its IMU; its standard error over
+``smooth_max_scale_error``) or whose free gravity is off by over ``max_gravity_error`` keeps its
+positions.
 """
 
 from __future__ import annotations

@@ -73,11 +73,13 @@ def test_a_camera_that_does_not_accelerate_keeps_its_positions():
     the visual positions stay (the street's slider)."""
     R = motion.BASE
     v = np.array([0.4, 0.1, 0.0])
-    t = np.arange(0.0, 3.1, 0.001)
+    rate = 1000.0
+    t = np.arange(0.0, 3.1, 1.0 / rate)
     rng = np.random.default_rng(0)
     noise = ImuNoise()
-    acc = np.tile(R.T @ -GRAVITY_W, (len(t), 1)) + rng.normal(size=(len(t), 3)) * noise.accelerometer_noise_density * 31.6
-    gyro = rng.normal(size=(len(t), 3)) * noise.gyroscope_noise_density * 31.6
+    white = rng.normal(size=(2, len(t), 3)) * np.sqrt(rate)  # white noise at the densities, sampled at rate
+    acc = np.tile(R.T @ -GRAVITY_W, (len(t), 1)) + white[0] * noise.accelerometer_noise_density
+    gyro = white[1] * noise.gyroscope_noise_density
     inertial = _inertial(ImuSamples(np.round(t * 1e6).astype(np.int64), acc, gyro))
     truth = TIMES[:, None] * v
     visual = _visual(truth, 0.002)
