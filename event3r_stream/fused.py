@@ -34,7 +34,6 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any, Iterable
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .camera import GridFit
 from .config import build, check_keys, subtable
@@ -49,7 +48,7 @@ from .mapping.posegraph import PoseGraph
 from .mapping.sim3 import Sim3
 from .mapping.smoothing import WindowSteps
 from .pipeline import KEYFRAME, PREDICTED, RESET, TRACKED, WindowPose
-from .poses import interpolate, tum_rows
+from .poses import interpolate, matrices, tum_rows
 from .windowing import EventWindow
 
 MODES = ("geometric", "network", "both")
@@ -437,9 +436,8 @@ class FusedReconstruction:
         if self._steps is None or odo.vi is not None or not len(rows):
             return rows
         out = np.array(rows, dtype=np.float64)
-        R_wc = Rotation.from_quat(out[:, 4:8]).as_matrix()
         sigma = odo.inertial.config.smooth_position_sigma * odo.unit_depth
-        out[:, 1:4] = self._steps.smooth(out[:, 0], R_wc, out[:, 1:4], sigma)
+        out[:, 1:4] = self._steps.smooth(out[:, 0], matrices(out)[:, :3, :3], out[:, 1:4], sigma)
         return out
 
     def _place(self, moved: Iterable[int]) -> None:
