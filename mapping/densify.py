@@ -2,7 +2,10 @@
 between them (CNN-SLAM style: geometry where it speaks, the network where it is silent), each
 weighted by how well it measures.
 
-Landmarks arrive as pixels on the keyframe's depth grid with their depth. The network's depth is
+Landmarks arrive as pixels on the keyframe's depth grid with their depth: the keyframe's own, and
+those that the ``near_keyframes`` beside it saw and that fall in its view, at their projections
+(tracks die and corners are found again under new ids, so a keyframe's own tracks miss much of
+what its neighbours measured on the same surfaces). The network's depth is
 first brought to the landmarks' scale (the median ratio: one scale per keyframe, which is how the
 two sources agree). Then, in log depth, each pixel fuses two estimates by their precision:
 
@@ -42,6 +45,7 @@ class DensifyConfig:
     min_landmarks: int = 5  # fewer: the keyframe's scale cannot be measured
     min_weight: float = 0.5  # landmarks alone give a pixel depth where their kernel weight reaches this
     max_deviation: float = 4.0  # landmarks further than this many robust sigmas from the median log depth are dropped
+    near_keyframes: int = 3  # the landmarks of the keyframes this near that a keyframe sees but did not track join its own
 
 
 @dataclass(frozen=True)

@@ -73,6 +73,7 @@ stated in its own unit: :meth:`relative_sim`, :meth:`keyframe_landmarks`.
 
 from __future__ import annotations
 
+import bisect
 import itertools
 from dataclasses import dataclass, field, replace
 from typing import Callable, Iterable
@@ -292,6 +293,7 @@ class Odometry:
         self.inertial = inertial
         self.vi: dict | None = None  # the visual-inertial initialisation's figures, once made
         self._map_start = 0  # first keyframe of the current map (since the last LOST)
+        self._map_starts = [0]  # every map's first keyframe, ascending
         self._vi_try: tuple[int, float | None] = (-1, None)  # the last initialisation try: (map, its scale)
         self._reloc_try: tuple[float, np.ndarray] | None = None  # the last window placed in an earlier map: (t, T_wc)
         self._search_wait: tuple[int, float, int] = (-1, 0.0, 0)  # (map, no scale search before this time, failed ones)
@@ -905,6 +907,7 @@ class Odometry:
         self._rays = {}
         self._first, self._first_poses = {}, {}
         self._map_start = max(self.keyframes, default=-1) + 1
+        self._map_starts.append(self._map_start)
         self._tracked = []
         self.counts[LOST] += 1
         return OdometryResult(T.copy(), LOST, self._current, 0, np.zeros(0, np.int64))
@@ -1412,35 +1415,62 @@ class Odometry:
             return float("nan")
         return float(np.median(_in_camera(kfr.T_wc, np.stack(X))[:, 2]))
 
-    def keyframe_landmarks(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def keyframe_landmarks(self, k: int, near: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(track ids, undistorted pixels (N,2), camera-frame points (N,3))`` of the landmarks
-        that keyframe ``k`` saw."""
+        that keyframe ``k`` saw; with ``near``, then those that the keyframes within ``near`` of it
+        in its map saw and it did not (a track lost and found again is a new landmark), in front of
+        it, at their projections (which may fall outside the image: the caller crops)."""
         kfr = self.keyframes[k]
-        found = [self.landmarks.get(int(j), self.retired.get(int(j))) for j in kfr.ids]  # no merged copy
+        ids = kfr.ids.tolist()
+        seen = set(ids)
+        for m in self._near_keyframes(k, near):
+            extra = [j for j in self.keyframes[m].ids.tolist() if j not in seen]
+            seen.update(extra)
+            ids += extra
+        found = [self.landmarks.get(j, self.retired.get(j)) for j in ids]  # no merged copy
         sel = np.fromiter((x is not None for x in found), bool, len(found))
         if not sel.any():
             return np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3))
-        X = np.stack([x for x in found if x is not None])
-        return kfr.ids[sel], kfr.uv[sel], _in_camera(kfr.T_wc, X) / kfr.unit
+        Xc = _in_camera(kfr.T_wc, np.stack([x for x in found if x is not None])) / kfr.unit
+        own = (np.arange(len(ids)) < len(kfr.ids))[sel]
+        pixels = np.empty((len(Xc), 2))
+        pixels[own] = kfr.uv[sel[:len(kfr.ids)]]
+        pixels[~own] = _project(Xc[~own], self.K)
+        keep = own | (Xc[:, 2] > 0)
+        return np.asarray(ids, np.int64)[sel][keep], pixels[keep], Xc[keep]
+
+    def _near_keyframes(self, k: int, near: int) -> list[int]:
+        """The keyframes within ``near`` places of ``k`` (in id order) that belong to its map."""
+        if near <= 0:
+            return []
+        order = list(self.keyframes)
+        i = order.index(k)
+        start = self._map_starts[bisect.bisect_right(self._map_starts, k) - 1]
+        end = next((s for s in self._map_starts if s > k), None)
+        return [m for m in order[max(0, i - near):i + near + 1]
+                if m != k and m >= start and (end is None or m < end)]
 
     def parallax(self, k: int, ids: np.ndarray) -> np.ndarray:
-        """How well the depths of keyframe ``k``'s landmarks ``ids`` are measured: the widest angle
-        (rad) at each between the rays to ``k`` and to a keyframe within ``window`` of it that saw it,
-        or the angle it was triangulated from when that is wider (a track's first pose, not a
-        keyframe)."""
+        """How well the landmarks ``ids`` are measured about keyframe ``k``: the widest angle (rad)
+        at each between the rays to two keyframes within ``window`` of ``k`` that saw it (``k``
+        among them where it did), or the angle it was triangulated from when that is wider (a
+        track's first pose, not a keyframe)."""
         found = [self.landmarks.get(int(j), self.retired.get(int(j))) for j in ids]
         X = np.stack([np.full(3, np.nan) if x is None else x for x in found]) if len(ids) else np.zeros((0, 3))
         best = np.array([self._angles.get(int(j), 0.0) for j in ids])
-        to_k = self.keyframes[k].T_wc[:3, 3] - X
-        to_k /= np.linalg.norm(to_k, axis=1, keepdims=True)
+        rays = []
         for m in range(k - self.config.window, k + self.config.window + 1):
             kfm = self.keyframes.get(m)
-            seen = np.isin(ids, kfm.ids) if kfm is not None and m != k else None
+            seen = np.isin(ids, kfm.ids) if kfm is not None else None
             if seen is None or not seen.any():
                 continue
-            to_m = kfm.T_wc[:3, 3] - X[seen]
-            cos = np.sum(to_m * to_k[seen], axis=1) / np.linalg.norm(to_m, axis=1)
-            best[seen] = np.maximum(best[seen], np.arccos(np.clip(cos, -1.0, 1.0)))
+            ray = np.full_like(X, np.nan)
+            ray[seen] = kfm.T_wc[:3, 3] - X[seen]
+            rays.append(ray / np.linalg.norm(ray, axis=1, keepdims=True))
+        for a, b in itertools.combinations(rays, 2):
+            cos = np.sum(a * b, axis=1)
+            both = np.isfinite(cos)
+            best[both] = np.maximum(best[both], np.arccos(np.clip(cos[both], -1.0, 1.0)))
         return np.nan_to_num(best)
 
     def relative_sim(self, a: int, T_wc: np.ndarray | int) -> Sim3:

@@ -754,6 +754,43 @@ def test_geometric_source_tracks_the_event_scene():
     assert uv[:, 0].min() > -1 and uv[:, 0].max() < fs.GRID_SIZE[0] and uv[:, 1].max() < fs.GRID_SIZE[1]
 
 
+def test_a_keyframe_takes_the_landmarks_that_its_neighbours_saw():
+    """On the room scene, tracks die and corners are found again under new ids, so a keyframe's
+    own tracks miss landmarks that the keyframes beside it saw on the same walls. With ``near``
+    those that project into its view are added after its own (which come first, unchanged), at
+    their projections; their depths are the walls' (the room's true depth at those pixels, in
+    the map's scale) as closely as its own landmarks', and each is measured from the angle its
+    own observers saw it from."""
+    scene, windows = fs.room_event_scene()
+    _, _, src = run_source(windows)
+    odo = src.odometry
+    kfs = sorted(odo.keyframes)
+    k = kfs[len(kfs) // 2]
+    ids, uv, X = odo.keyframe_landmarks(k)
+    ids_n, uv_n, X_n = odo.keyframe_landmarks(k, near=3)
+    n = len(ids)
+    np.testing.assert_array_equal(ids_n[:n], ids)
+    np.testing.assert_array_equal(uv_n[:n], uv)
+    np.testing.assert_array_equal(X_n[:n], X)
+    assert len(ids_n) >= n + 20 and not np.isin(ids_n[n:], ids).any()
+    assert np.all(X_n[n:, 2] > 0)
+    times = {round(scene.t_ref_s(w), 6): w for w in range(len(scene))}
+    W, H = fs.EVENT_SIZE
+    depth = synthetic.room_pointmap(scene.truth[times[round(odo.keyframes[k].t_s, 6)]], src.K, W, H, fs.ROOM)[..., 2]
+    inside = (uv_n[:, 0] > -0.5) & (uv_n[:, 0] < W - 0.5) & (uv_n[:, 1] > -0.5) & (uv_n[:, 1] < H - 0.5)
+    px = np.rint(uv_n[inside]).astype(int)
+    log_error = np.log(X_n[inside, 2]) - np.log(depth[px[:, 1], px[:, 0]])
+    own = inside[:n].sum()
+    log_error -= np.median(log_error[:own])  # the monocular map's scale
+    assert inside[n:].sum() >= 10
+    assert np.median(np.abs(log_error[own:])) < max(2 * np.median(np.abs(log_error[:own])), 0.01)
+    parallax = odo.parallax(k, ids_n)
+    assert np.all(parallax[n:] > np.radians(0.49)) and np.all(parallax < np.radians(30))
+    grid = fs.event_camera().fit(*fs.GRID_SIZE)
+    _, z_grid, _ = src.landmarks(k, grid, near=3)
+    assert len(z_grid) == inside.sum()  # the source crops to the image
+
+
 def test_a_pause_with_no_events_holds_the_pose():
     """A pause: four windows without events. Their frames are all zero (the stream is not
     sparse, so no frame borrows the previous window's events), the tracker has nothing and the
