@@ -60,7 +60,7 @@ class FusedConfig:
     """``[frontend]`` (mode, geometric settings, weights, densify) and ``[fusion]`` of the pipeline config."""
 
     mode: str = "both"
-    covisibility: int = 2  # Event3R factors from a new keyframe to this many previous keyframes
+    covisibility: int = 1  # Event3R factors from a new keyframe to this many previous keyframes
     voxel_fraction: float = 0.01  # fusion voxel edge relative to the first keyframe's median depth
     recent_windows: int = 64  # windows' voxels kept so that a keyframe chosen late can be encoded
     revisit_baseline: float = 0.1  # a keyframe this near an older one (share of its depth) ...
