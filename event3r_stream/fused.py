@@ -324,8 +324,8 @@ class FusedReconstruction:
 
     def _landmarks(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Keyframe ``k``'s landmarks on the depth grid: pixels, depth and log-depth error."""
-        uv, z, parallax = self.geo.landmarks(k, self.grid, self.config.densify.near_keyframes)
-        return uv, z, densify.log_depth_sigma(parallax, float(self.geo.K[0, 0]), self.config.densify)
+        uv, z, parallax, views = self.geo.landmarks(k, self.grid, self.config.densify.near_keyframes)
+        return uv, z, densify.log_depth_sigma(parallax, float(self.geo.K[0, 0]), self.config.densify, views)
 
     def _covered(self, k: int, keyframes: Iterable[int]) -> bool:
         """Whether one of the older ``keyframes`` (not among the odometry's window before ``k``)

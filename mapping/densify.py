@@ -45,6 +45,7 @@ class DensifyConfig:
     min_landmarks: int = 5  # fewer: the keyframe's scale cannot be measured
     min_weight: float = 0.5  # landmarks alone give a pixel depth where their kernel weight reaches this
     max_deviation: float = 4.0  # landmarks further than this many robust sigmas from the median log depth are dropped
+    unverified_factor: float = 2.0  # a landmark fewer than three keyframes saw: its log-depth error times this
     near_keyframes: int = 3  # the landmarks of the keyframes this near that a keyframe sees but did not track join its own
 
 
@@ -59,11 +60,15 @@ class CorrectedDepth:
     network_sigma: float = float("nan")  # the network's log-depth error on this keyframe (NaN: not measured)
 
 
-def log_depth_sigma(parallax: np.ndarray, focal_px: float, config: DensifyConfig = DensifyConfig()) -> np.ndarray:
+def log_depth_sigma(parallax: np.ndarray, focal_px: float, config: DensifyConfig = DensifyConfig(),
+                    views: np.ndarray | None = None) -> np.ndarray:
     """Each landmark's log-depth error from the ``parallax`` (rad) it was measured from: a ray's
-    error (``track_px`` over the focal length) over the angle, ``landmark_sigma`` at least."""
+    error (``track_px`` over the focal length) over the angle, ``landmark_sigma`` at least; times
+    ``unverified_factor`` where fewer than three keyframes saw it (``views``): two rays always
+    meet somewhere, so a wrong track is only caught by a third view."""
     ray = config.track_px / focal_px
-    return np.maximum(config.landmark_sigma, ray / np.maximum(np.asarray(parallax, np.float64), 1e-6))
+    sigma = np.maximum(config.landmark_sigma, ray / np.maximum(np.asarray(parallax, np.float64), 1e-6))
+    return sigma if views is None else np.where(np.asarray(views) < 3, config.unverified_factor * sigma, sigma)
 
 
 def _splat(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray, weights: np.ndarray

@@ -1450,20 +1450,22 @@ class Odometry:
         return [m for m in order[max(0, i - near):i + near + 1]
                 if m != k and m >= start and (end is None or m < end)]
 
-    def parallax(self, k: int, ids: np.ndarray) -> np.ndarray:
+    def parallax(self, k: int, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """How well the landmarks ``ids`` are measured about keyframe ``k``: the widest angle (rad)
         at each between the rays to two keyframes within ``window`` of ``k`` that saw it (``k``
         among them where it did), or the angle it was triangulated from when that is wider (a
-        track's first pose, not a keyframe)."""
+        track's first pose, not a keyframe); and how many of those keyframes saw it."""
         found = [self.landmarks.get(int(j), self.retired.get(int(j))) for j in ids]
         X = np.stack([np.full(3, np.nan) if x is None else x for x in found]) if len(ids) else np.zeros((0, 3))
         best = np.array([self._angles.get(int(j), 0.0) for j in ids])
+        views = np.zeros(len(ids), np.int64)
         rays = []
         for m in range(k - self.config.window, k + self.config.window + 1):
             kfm = self.keyframes.get(m)
             seen = np.isin(ids, kfm.ids) if kfm is not None else None
             if seen is None or not seen.any():
                 continue
+            views += seen
             ray = np.full_like(X, np.nan)
             ray[seen] = kfm.T_wc[:3, 3] - X[seen]
             rays.append(ray / np.linalg.norm(ray, axis=1, keepdims=True))
@@ -1471,7 +1473,7 @@ class Odometry:
             cos = np.sum(a * b, axis=1)
             both = np.isfinite(cos)
             best[both] = np.maximum(best[both], np.arccos(np.clip(cos[both], -1.0, 1.0)))
-        return np.nan_to_num(best)
+        return np.nan_to_num(best), views
 
     def relative_sim(self, a: int, T_wc: np.ndarray | int) -> Sim3:
         """``S_ab`` between keyframe ``a`` and a keyframe id or a pose, in ``a``'s own unit

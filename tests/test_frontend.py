@@ -747,10 +747,11 @@ def test_geometric_source_tracks_the_event_scene():
         assert cos > np.cos(np.radians(15)), (a, b, np.degrees(np.arccos(cos)))
         assert fs.rotation_deg(S.R, rel[:3, :3]) < 0.3
     grid = fs.event_camera().fit(*fs.GRID_SIZE)
-    uv, z, parallax = src.landmarks(kfs[-1], grid)
+    uv, z, parallax, views = src.landmarks(kfs[-1], grid)
     assert len(z) > 30 and np.all(z > 0) and np.isfinite(src.median_depth(kfs[-1]))
     # each was triangulated from half a degree at least (a map's start); views of a room stay under 30
     assert parallax.shape == z.shape and np.all(parallax > np.radians(0.49)) and np.all(parallax < np.radians(30))
+    assert views.shape == z.shape and np.all(views >= 1)  # the keyframe saw each of its own
     assert uv[:, 0].min() > -1 and uv[:, 0].max() < fs.GRID_SIZE[0] and uv[:, 1].max() < fs.GRID_SIZE[1]
 
 
@@ -784,10 +785,11 @@ def test_a_keyframe_takes_the_landmarks_that_its_neighbours_saw():
     log_error -= np.median(log_error[:own])  # the monocular map's scale
     assert inside[n:].sum() >= 10
     assert np.median(np.abs(log_error[own:])) < max(2 * np.median(np.abs(log_error[:own])), 0.01)
-    parallax = odo.parallax(k, ids_n)
+    parallax, views = odo.parallax(k, ids_n)
     assert np.all(parallax[n:] > np.radians(0.49)) and np.all(parallax < np.radians(30))
+    assert np.all(views[:n] >= 1) and np.all(views[n:] >= 1) and views.max() >= 3
     grid = fs.event_camera().fit(*fs.GRID_SIZE)
-    _, z_grid, _ = src.landmarks(k, grid, near=3)
+    _, z_grid, _, _ = src.landmarks(k, grid, near=3)
     assert len(z_grid) == inside.sum()  # the source crops to the image
 
 

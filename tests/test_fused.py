@@ -545,6 +545,26 @@ def test_a_landmark_measured_from_little_parallax_counts_for_less():
         assert rel(fuse(None).depth) > 0.15 and rel(fuse(sigma).depth) < 0.03
 
 
+def test_a_landmark_only_two_keyframes_saw_counts_for_less():
+    """The same twins, 60% too far, now measured from the same parallax as the good landmarks but
+    seen by two keyframes where the good ones were seen by four: ``unverified_factor`` doubles
+    their log-depth error (a wrong track's two rays still meet; a third view would have caught
+    it), so they weigh a quarter as much and the depth near the landmarks is pulled a tenth off
+    instead of a quarter."""
+    truth, _, uv, z, _ = depth_scene()
+    uv2, z2 = np.concatenate([uv, uv]), np.concatenate([z, 1.6 * z])
+    parallax = np.full(len(z2), np.radians(30.0))
+    views = np.r_[np.full(len(z), 4), np.full(len(z), 2)]
+    plain = densify.log_depth_sigma(parallax, 50.0)
+    sigma = densify.log_depth_sigma(parallax, 50.0, views=views)
+    factor = densify.DensifyConfig().unverified_factor
+    np.testing.assert_array_equal(sigma, np.where(views < 3, factor, 1.0) * plain)
+    iu, iv = np.rint(uv).astype(int).T
+    rel = lambda d: float(np.median(np.abs(d[iv, iu] / truth[iv, iu] - 1)))  # noqa: E731
+    assert rel(densify.landmark_depth(truth.shape, uv2, z2, sigma=plain).depth) > 0.2
+    assert rel(densify.landmark_depth(truth.shape, uv2, z2, sigma=sigma).depth) < 0.12
+
+
 def test_correct_depth_with_too_few_landmarks_leaves_the_scale_unmeasured():
     """Fewer than ``min_landmarks`` usable landmarks (here 4, and landmarks with invalid depth that
     do not count): the scale is NaN and the network depth is returned as it is, for the caller to

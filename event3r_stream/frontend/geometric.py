@@ -322,9 +322,11 @@ class GeometricSource:
         sig_t = c.trans_sigma * (float(np.linalg.norm(S.t)) + 0.01 * (depth if np.isfinite(depth) else 1.0))
         return S, np.array([c.rot_sigma] * 3 + [max(sig_t, 1e-4)] * 3 + [c.scale_sigma])
 
-    def landmarks(self, k: int, grid: GridFit, near: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def landmarks(self, k: int, grid: GridFit, near: int = 0
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Keyframe ``k``'s landmarks on a depth grid: pixels ``(N, 2)`` (grid coordinates), depth,
-        and the parallax (rad) their depth was measured from (:meth:`Odometry.parallax`); with
+        the parallax (rad) their depth was measured from and how many keyframes near ``k`` saw
+        each (:meth:`Odometry.parallax`); with
         ``near``, also those of the keyframes within ``near`` of it that it sees and did not track
         (:meth:`Odometry.keyframe_landmarks`)."""
         ids, uv, X = self.odometry.keyframe_landmarks(k, near)
@@ -332,9 +334,9 @@ class GeometricSource:
         inside = (uv[:, 0] > -0.5) & (uv[:, 0] < cam.width - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < cam.height - 0.5)
         ids, uv, X = ids[inside], uv[inside], X[inside]
         if not len(uv):
-            return np.zeros((0, 2)), np.zeros(0), np.zeros(0)
+            return np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
         gu, gv = grid.apply(uv[:, 0], uv[:, 1])
-        return np.stack([gu, gv], axis=1), X[:, 2], self.odometry.parallax(k, ids)
+        return np.stack([gu, gv], axis=1), X[:, 2], *self.odometry.parallax(k, ids)
 
     def median_depth(self, k: int) -> float:
         """Median landmark depth of keyframe ``k`` (NaN without landmarks)."""
