@@ -11,7 +11,8 @@ two sources agree). Then, in log depth, each pixel fuses two estimates by their 
 
 * the landmarks around it, spread by a Gaussian kernel, each weighted by its own log-depth
   error: ``landmark_sigma`` at best, more where it was triangulated from little parallax
-  (:func:`log_depth_sigma`: a track's pixel error over the angle). Their weight ``w`` is about the
+  (:func:`log_depth_sigma`: a track's pixel error over the angle), and ``unverified_factor``
+  times more where fewer than three keyframes saw it. Their weight ``w`` is about the
   number of well-measured landmarks within the kernel;
 * the network's depth, with the error it shows on this keyframe: the robust spread of its
   residuals at the landmarks, less the landmarks' own (``min_network_sigma`` at least).
