@@ -245,10 +245,11 @@ def test_a_view_seen_before_adds_no_pointmap_though_no_pose_says_so():
     (relocalisation asks for more PnP inliers than there are tracks): a new map starts where the
     prediction puts it, away from the first pass's keyframes, so no pose makes its keyframes
     revisits. Their views match the first pass's keyframes' tracks over the whole image, so most
-    add no pointmap (``revisit_matches``): the map grows by less than half of what it grows with
-    the rule off, where every one of them adds a copy of the room beside it (over 30 %). The
-    poses are the same either way, and the first pass alone, which sees each view once, has no
-    such revisit."""
+    add no pointmap (``revisit_matches``): fewer than half of them add one, and the map grows by
+    under 60 % of what it grows with the rule off, where every one of them adds a copy of the room
+    beside it (over a quarter of the first pass's cells; the young map's first keyframes, whose
+    landmarks few keyframes saw yet, cover fewer pixels than its later ones). The poses are the
+    same either way, and the first pass alone, which sees each view once, has no such revisit."""
     import test_frontend
 
     scene, windows, view = test_frontend.looped_room(second_from=12)
@@ -264,8 +265,10 @@ def test_a_view_seen_before_adds_no_pointmap_though_no_pose_says_so():
     np.testing.assert_allclose(trajectory(on), trajectory(off), atol=1e-9)
     _, first = run_loop("geometric", windows[:n], truth[:n])
     assert first.counts["revisits"] == 0 and set(first.fmap.keyframes) == set(first.keyframes)
+    assert set(second) <= set(every.fmap.keyframes)
+    assert len(set(second) & set(recon.fmap.keyframes)) < 0.5 * len(second), (second, sorted(recon.fmap.keyframes))
     grown, grown_every = len(recon.fmap) - len(first.fmap), len(every.fmap) - len(first.fmap)
-    assert grown_every > 0.3 * len(first.fmap) and grown < 0.5 * grown_every, (len(first.fmap), grown, grown_every)
+    assert grown_every > 0.25 * len(first.fmap) and grown < 0.6 * grown_every, (len(first.fmap), grown, grown_every)
 
 
 def test_a_young_map_merged_into_an_old_one_takes_its_graph_nodes_and_pointmaps_along():
