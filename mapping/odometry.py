@@ -1445,10 +1445,9 @@ class Odometry:
             return []
         order = list(self.keyframes)
         i = order.index(k)
-        start = self._map_starts[bisect.bisect_right(self._map_starts, k) - 1]
-        end = next((s for s in self._map_starts if s > k), None)
+        same_map = bisect.bisect_right(self._map_starts, k)  # maps whose first keyframe is k's or older
         return [m for m in order[max(0, i - near):i + near + 1]
-                if m != k and m >= start and (end is None or m < end)]
+                if m != k and bisect.bisect_right(self._map_starts, m) == same_map]
 
     def parallax(self, k: int, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """How well the landmarks ``ids`` are measured about keyframe ``k``: the widest angle (rad)
