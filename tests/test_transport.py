@@ -14,7 +14,16 @@ from event3r_stream.events import Events
 from event3r_stream.io import transport, wire
 from event3r_stream.io.listener import Applied, MapMirror, RunListener
 from event3r_stream.io.transport import EventPublisher, EventSubscriber, Keys, RunPublisher
-from zenoh_loopback import MapStore, client, connect, endpoint, hub, publish_changes, wait_until  # noqa: F401
+from zenoh_loopback import (  # noqa: F401
+    MapStore,
+    client,
+    connect,
+    endpoint,
+    hub,
+    publish_changes,
+    wait_subscribed,
+    wait_until,
+)
 
 
 def _rows(n: int) -> np.ndarray:
@@ -83,7 +92,7 @@ def test_busy_endpoint_is_a_one_line_error(hub, endpoint):
 # ---------------------------------------------------------------- map, trajectory, status
 
 
-def test_late_subscriber_gets_the_whole_map_through_the_queryable(served, client):
+def test_late_subscriber_gets_the_whole_map_through_the_queryable(served, hub, client):
     pub, store, rows = served
     publish_changes(pub, store, 20)  # nobody listens yet: these deltas reach no one
     assert pub.flush()
@@ -91,7 +100,7 @@ def test_late_subscriber_gets_the_whole_map_through_the_queryable(served, client
         assert listener.sync(timeout=5)
         store.assert_same(listener.map())
         np.testing.assert_array_equal(listener.trajectory(), rows)
-        assert wait_until(lambda: pub.has_subscribers)
+        assert wait_subscribed(hub, Keys("served").map_delta)
         publish_changes(pub, store, 3)
         assert wait_until(lambda: listener.stats()["map_version"] == store.version)
         store.assert_same(listener.map())
@@ -267,7 +276,10 @@ def test_failing_provider_answers_an_error_not_a_crash(hub, client, caplog):
 def test_keyframes_and_poses_reach_the_listener(hub, client):
     rng = np.random.default_rng(0)
     with RunListener(client, "kf") as listener, RunPublisher(hub, "kf") as pub:
-        assert wait_until(lambda: pub.has_subscribers)
+        # The listener declares its pose subscriber before its keyframe one: wait for both.
+        keyframe_probe = hub.declare_publisher(Keys("kf").keyframe(0))
+        assert wait_until(lambda: pub.has_subscribers and keyframe_probe.matching_status.matching)
+        keyframe_probe.undeclare()
         T = np.eye(4)
         T[:3, 3] = [1, 2, 3]
         for i in range(4):

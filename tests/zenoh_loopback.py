@@ -35,6 +35,20 @@ def wait_until(condition: Callable[[], object], timeout: float = 5.0, step: floa
     return bool(condition())
 
 
+def wait_subscribed(session: zenoh.Session, *keys: str, timeout: float = 5.0) -> bool:
+    """Wait until every key has a subscriber, seen from ``session`` through a probe publisher each.
+
+    A listener declares its subscribers one by one, so its pose subscriber reaching the
+    publisher says nothing yet of its keyframe or map-delta ones.
+    """
+    probes = [session.declare_publisher(key) for key in keys]
+    try:
+        return wait_until(lambda: all(p.matching_status.matching for p in probes), timeout)
+    finally:
+        for probe in probes:
+            probe.undeclare()
+
+
 def connect(endpoint: str) -> zenoh.Session:
     """A client session connected to ``endpoint`` (waits until the link is up)."""
     session = open_session(zenoh_config(connect=[endpoint]))
