@@ -127,14 +127,19 @@ class FeatureTracker:
     def _follow(self, frame: np.ndarray) -> None:
         p0 = self._pts.reshape(-1, 1, 2)
         p1, ok1, _ = cv2.calcOpticalFlowPyrLK(self._prev, frame, p0, None, **self._lk)
-        p0b, ok2, _ = cv2.calcOpticalFlowPyrLK(frame, self._prev, p1, None, **self._lk)
-        ok_klt = (ok1.reshape(-1) == 1) & (ok2.reshape(-1) == 1)
-        fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
         p1 = p1.reshape(-1, 2)
         inside = self._inside(p1, frame.shape)
-        good = ok_klt & (fb <= self.config.fb_threshold) & inside
-        self.stats["lost_klt"] += int((~(ok_klt & inside)).sum())
-        self.stats["lost_fb"] += int((ok_klt & inside & ~good).sum())
+        ok_klt = (ok1.reshape(-1) == 1) & inside
+        # back again only where the step found the point inside (KLT tracks each point on its own)
+        ahead = np.flatnonzero(ok_klt)
+        fb = np.full(len(p1), np.inf)
+        if len(ahead):
+            p0b, ok2, _ = cv2.calcOpticalFlowPyrLK(frame, self._prev, p1[ahead].reshape(-1, 1, 2), None, **self._lk)
+            ok_klt[ahead] = ok2.reshape(-1) == 1
+            fb[ahead] = np.linalg.norm(p0b.reshape(-1, 2) - self._pts[ahead], axis=1)
+        good = ok_klt & (fb <= self.config.fb_threshold)
+        self.stats["lost_klt"] += int((~ok_klt).sum())
+        self.stats["lost_fb"] += int((ok_klt & ~good).sum())
         self._ids, self._pts = self._ids[good], p1[good].astype(np.float32)
 
     def _inside(self, pts: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
