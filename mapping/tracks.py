@@ -5,8 +5,8 @@ feature keeps the id it was detected with for as long as it is tracked, so that 
 (``mapping.odometry``) a track is one landmark's observations across many windows:
 
 * **KLT** (OpenCV's pyramidal Lucas-Kanade) from the previous frame into the new one, then back
-  again; a feature whose round trip misses its start by more than ``fb_threshold`` pixels, or
-  that leaves the image, is lost.
+  again from where it found the features inside the image; a feature whose round trip misses its
+  start by more than ``fb_threshold`` pixels, or that leaves the image, is lost.
 * **Bucketing**: the image is cut into ``bucket_px`` cells holding at most ``per_bucket``
   features each, so that tracks cover the view rather than pile up on one textured object.
 * **Re-detection** (Shi-Tomasi corners) when the live tracks fall under ``redetect_fraction``
