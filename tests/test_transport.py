@@ -296,20 +296,23 @@ def test_keyframes_and_poses_reach_the_listener(hub, client):
 # ---------------------------------------------------------------- never blocking
 
 
-def _timed_poses(pub: RunPublisher, n: int) -> float:
-    T = np.eye(4)
-    start = time.perf_counter()
-    for i in range(n):
-        pub.pose(i * 0.05, T, 0, 1.0)
-    return time.perf_counter() - start
-
-
 def test_publishing_never_waits_for_a_slow_subscriber(hub, client):
     pub = RunPublisher(hub, "slow", max_queue=16)
-    sub = client.declare_subscriber(Keys("slow").pose, lambda s: time.sleep(0.05))
+    release = threading.Event()
+    sub = client.declare_subscriber(Keys("slow").pose, lambda s: release.wait(30))  # stuck until released
     assert wait_until(lambda: pub.has_subscribers)
-    elapsed = _timed_poses(pub, 60)
-    assert elapsed < 1.0, f"60 poses took {elapsed:.2f} s; waiting for the subscriber would take 3 s"
+    sent = threading.Event()
+
+    def publish() -> None:
+        for i in range(60):
+            pub.pose(i * 0.05, np.eye(4), 0, 1.0)
+        sent.set()
+
+    threading.Thread(target=publish, daemon=True).start()
+    try:
+        assert sent.wait(10), "publishing waited for a subscriber that takes no message"
+    finally:
+        release.set()
     sub.undeclare()
     pub.close(timeout=1)
 
