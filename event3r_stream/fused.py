@@ -149,7 +149,7 @@ class FusedReconstruction:
         self._odometry_factor: dict[int, tuple[int, int]] = {}  # keyframe k -> (previous keyframe, factor id)
         self._revisits: set[int] = set()  # keyframes that added no pointmap: the map had their view
         self._superseded: set[int] = set()  # revisits whose view a later revisit saw again (to cull)
-        self._net_depth: dict[int, np.ndarray] = {}  # the network's depth of the latest keyframes
+        self._net_depth: dict[int, np.ndarray] = {}  # the network's depth of the latest and the stale keyframes
         self._stale: set[int] = set()  # map keyframes whose landmarks moved since their pointmap was made
         self._depth_sigma: dict[int, float] = {}  # keyframe -> the network's log-depth error there
         self._densifier: ThreadPoolExecutor | None = None  # makes the keyframes' pointmaps beside the loop
@@ -415,13 +415,15 @@ class FusedReconstruction:
     def finish(self) -> tuple[tuple[int, int, np.ndarray], ...]:
         """The end of the stream: the last keyframe's pointmap and factors in; the odometry's final
         bundle adjustment (:meth:`~.mapping.odometry.Odometry.refine`), whose keyframes' factors are
-        measured again and pointmaps re-fused; the graph optimised; the densifying thread released.
+        measured again; every map keyframe densified again from the final landmarks (its own and
+        its neighbours' moved though its pose may not have: the first keyframe holds the gauge);
+        the graph optimised; the densifying thread released.
         Returns the windows the odometry placed again on the final landmarks, as
         :attr:`WindowPose.revised` holds them."""
         self._settle()
         moved = tuple(k for k in self.geo.odometry.refine() if k in self.keyframes)
         self._refresh_odometry_factors(moved)
-        self._restore_settled(moved, everything=True)
+        self._restore_settled(self.fmap.keyframes if self.fmap is not None else (), everything=True)
         self._place(set(self.graph.update()) | set(moved))
         if self._densifier is not None:
             self._densifier.shutdown()
@@ -518,27 +520,28 @@ class FusedReconstruction:
         return done
 
     def _prune_net_depth(self) -> None:
-        """The network's depth kept for the window's keyframes and the stale ones only."""
-        for old in sorted(self._net_depth)[: -self.geo.config.odometry.window - 1]:
+        """The network's depth kept for the stale keyframes and the newest ones only: those the
+        window still adjusts, and those the stream's end densifies again (the last
+        ``final_keyframes``, the final bundle adjustment's), a grid of floats each."""
+        odo = self.geo.config.odometry
+        for old in sorted(self._net_depth)[: -max(odo.window, odo.final_keyframes) - 1]:
             if old not in self._stale:
                 del self._net_depth[old]
 
     def _restore(self, k: int) -> None:
         """Keyframe ``k``'s stored pointmap again from its landmarks as the bundle adjustment left
         them (with the network's depth when it is still kept)."""
-        if self.fmap is None or k not in self.fmap:
+        if self.fmap is None or k not in self.fmap or (self.net is not None and k not in self._net_depth):
             return
         W, H = self.size
         uv, z, sigma = self._landmarks(k)
         if self.net is None:
             corrected = densify.landmark_depth((H, W), uv, z, self.config.densify, sigma)
-        elif k in self._net_depth:
+        else:
             corrected = densify.correct_depth(self._net_depth[k], uv, z, self.config.densify, sigma)
             if not np.isfinite(corrected.scale):
                 return
             self._depth_sigma[k] = corrected.network_sigma
-        else:
-            return
         self.fmap.replace_keyframe(k, *densify.to_pointmap(corrected, self.K), self.graph.pose(k))
 
     # --- factors and weights --------------------------------------------------------------

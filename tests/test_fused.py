@@ -156,9 +156,9 @@ def test_geometric_mode_builds_the_graph_from_the_odometry():
 def test_a_refined_keyframe_is_densified_again_once_when_the_window_leaves_it(monkeypatch):
     """The bundle adjustment moves each keyframe's landmarks with every keyframe of its window;
     the keyframe's pointmap is made again from them once, when the window has left it, not after
-    each adjustment; at the stream's end, the keyframes still in the window and those the final
-    bundle adjustment moved, once each. The stored depth is the landmarks' (the room's true depth
-    within 5%)."""
+    each adjustment; at the stream's end, every keyframe of the map once more, from the final
+    landmarks (the first keyframe too, whose pose holds the gauge and never moves). The stored
+    depth is the landmarks' (the room's true depth within 5%)."""
     calls, finish_at = [], []
     restore, finish = FusedReconstruction._restore, FusedReconstruction.finish
 
@@ -177,7 +177,7 @@ def test_a_refined_keyframe_is_densified_again_once_when_the_window_leaves_it(mo
     during, at_end = calls[:finish_at[0]], [k for k, _ in calls[finish_at[0]:]]
     assert len(during) > 2 and at_end, calls
     assert all(k not in recent for k, recent in during), during
-    assert len({k for k, _ in during}) == len(during) and len(set(at_end)) == len(at_end)
+    assert len({k for k, _ in during}) == len(during) and sorted(at_end) == recon.fmap.keyframes
     assert all(k in recon.fmap for k, _ in calls) and not recon._stale
     m = from_first_keyframe(poses, scene.truth)
     assert_keyframe_depth(recon.keyframe_states(), scene, m["scale"], coverage=0.5, error=0.05)
