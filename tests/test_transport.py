@@ -276,10 +276,7 @@ def test_failing_provider_answers_an_error_not_a_crash(hub, client, caplog):
 def test_keyframes_and_poses_reach_the_listener(hub, client):
     rng = np.random.default_rng(0)
     with RunListener(client, "kf") as listener, RunPublisher(hub, "kf") as pub:
-        # The listener declares its pose subscriber before its keyframe one: wait for both.
-        keyframe_probe = hub.declare_publisher(Keys("kf").keyframe(0))
-        assert wait_until(lambda: pub.has_subscribers and keyframe_probe.matching_status.matching)
-        keyframe_probe.undeclare()
+        assert wait_subscribed(hub, Keys("kf").pose, Keys("kf").keyframe(0))
         T = np.eye(4)
         T[:3, 3] = [1, 2, 3]
         for i in range(4):
