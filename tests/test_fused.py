@@ -27,6 +27,7 @@ from event3r_stream.assembly import build_reconstruction
 from event3r_stream.frontend.network import NetworkSource
 from event3r_stream.frontend.weights import SourceWeights
 from event3r_stream.fused import FusedConfig, FusedReconstruction
+from event3r_stream.mapping.fusion import FusionMap
 from event3r_stream.mapping.geometry import umeyama
 from event3r_stream.mapping import densify, synthetic
 from event3r_stream.mapping.posegraph import PoseGraph
@@ -153,31 +154,43 @@ def test_geometric_mode_builds_the_graph_from_the_odometry():
     assert summary["odometry"]["counts"] == odo.counts
 
 
-def test_a_refined_keyframe_is_densified_again_once_when_the_window_leaves_it(monkeypatch):
+@pytest.mark.parametrize("mode", ["geometric", "both"])
+def test_a_refined_keyframe_is_densified_again_once_when_the_window_leaves_it(monkeypatch, mode):
     """The bundle adjustment moves each keyframe's landmarks with every keyframe of its window;
     the keyframe's pointmap is made again from them once, when the window has left it, not after
     each adjustment; at the stream's end, every keyframe of the map once more, from the final
     landmarks (the first keyframe too, whose pose holds the gauge and never moves). The stored
-    depth is the landmarks' (the room's true depth within 5%)."""
+    depth is the landmarks' (the room's true depth within 5%); with the network (an oracle here),
+    its depth is kept for every keyframe that the end densifies again."""
     calls, finish_at = [], []
     restore, finish = FusedReconstruction._restore, FusedReconstruction.finish
+
+    made_again = []  # the keyframes whose pointmap a densifying made again (not skipped)
+    replace_keyframe = FusionMap.replace_keyframe
 
     def spy(self, k):
         calls.append((k, sorted(self.keyframes)[-self.geo.config.odometry.window - 1:]))
         return restore(self, k)
 
+    def replacing(self, k, *args):
+        made_again.append(k)
+        return replace_keyframe(self, k, *args)
+
     def finishing(self):
-        finish_at.append(len(calls))
+        finish_at.append((len(calls), len(made_again)))
         return finish(self)
 
     monkeypatch.setattr(FusedReconstruction, "_restore", spy)
     monkeypatch.setattr(FusedReconstruction, "finish", finishing)
+    monkeypatch.setattr(FusionMap, "replace_keyframe", replacing)
     scene, windows = fs.room_event_scene()
-    poses, recon = run_loop("geometric", windows, scene.truth, frontend={"odometry": {"window": 3}})
-    during, at_end = calls[:finish_at[0]], [k for k, _ in calls[finish_at[0]:]]
+    poses, recon = run_loop(mode, windows, scene.truth, frontend={"odometry": {"window": 3}})
+    (n_calls, n_made), = finish_at
+    during, at_end = calls[:n_calls], [k for k, _ in calls[n_calls:]]
     assert len(during) > 2 and at_end, calls
     assert all(k not in recent for k, recent in during), during
     assert len({k for k, _ in during}) == len(during) and sorted(at_end) == recon.fmap.keyframes
+    assert sorted(made_again[n_made:]) == recon.fmap.keyframes  # none skipped for want of the network's depth
     assert all(k in recon.fmap for k, _ in calls) and not recon._stale
     m = from_first_keyframe(poses, scene.truth)
     assert_keyframe_depth(recon.keyframe_states(), scene, m["scale"], coverage=0.5, error=0.05)
