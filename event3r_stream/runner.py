@@ -50,6 +50,7 @@ from .events import Events
 from .imu import ImuCalibration, ImuSamples
 from .io import outputs
 from .pipeline import KEYFRAME, WindowPose
+from .mapping.geometry import in_image
 from .mapping.sim3 import Sim3
 from .poses import matrices, tum_rows
 from .voxel import Voxelizer
@@ -473,6 +474,6 @@ def resample_to_sensor(image: np.ndarray, grid: GridFit, width: int, height: int
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
     gu, gv = grid.apply(u, v)
     out = map_coordinates(np.asarray(image, dtype=np.float32), [gv, gu], order=1, mode="constant", cval=0.0)
-    inside = (gu >= -0.5) & (gu <= grid.width - 0.5) & (gv >= -0.5) & (gv <= grid.height - 0.5)
+    inside = in_image(np.stack([gu, gv], axis=-1), grid.width, grid.height)
     return np.where(inside, out, 0.0).astype(np.float32)
 

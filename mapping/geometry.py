@@ -298,6 +298,13 @@ def keyframe_relative(ab: PairOutput, ba: PairOutput, pts_a: np.ndarray | None =
     return rel.rescaled(s_a, s_b)
 
 
+def in_image(uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Which pixels ``uv`` (``(..., 2)``, ``(u, v)``) fall on a ``width x height`` image (its
+    pixels' extent, centres at integers)."""
+    u, v = uv[..., 0], uv[..., 1]
+    return (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
+
+
 def overlap_fraction(pts_b_in_a: np.ndarray, conf_b: np.ndarray, K_a: np.ndarray, size_a: tuple[int, int],
                      min_conf: float = 1.5) -> float:
     """Share of b's pixels that are confident and whose points land inside a's image, in front.
@@ -308,7 +315,7 @@ def overlap_fraction(pts_b_in_a: np.ndarray, conf_b: np.ndarray, K_a: np.ndarray
     ok = _confident(pts, np.asarray(conf_b), min_conf)
     uv, z = project(pts, np.asarray(K_a, dtype=np.float64))
     w, h = size_a
-    inside = (z > 0) & (uv[..., 0] >= -0.5) & (uv[..., 0] <= w - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= h - 0.5)
+    inside = (z > 0) & in_image(uv, w, h)
     return float((ok & inside).mean())
 
 

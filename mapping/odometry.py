@@ -292,8 +292,7 @@ class Odometry:
         self.config = config
         self.inertial = inertial
         self.vi: dict | None = None  # the visual-inertial initialisation's figures, once made
-        self._map_start = 0  # first keyframe of the current map (since the last LOST)
-        self._map_starts = [0]  # every map's first keyframe, ascending
+        self._map_starts = [0]  # every map's first keyframe, ascending (the last: the current map's)
         self._vi_try: tuple[int, float | None] = (-1, None)  # the last initialisation try: (map, its scale)
         self._reloc_try: tuple[float, np.ndarray] | None = None  # the last window placed in an earlier map: (t, T_wc)
         self._search_wait: tuple[int, float, int] = (-1, 0.0, 0)  # (map, no scale search before this time, failed ones)
@@ -461,8 +460,8 @@ class Odometry:
             return None
         init = initialise(self.inertial, list(range(len(frames))), [t for t, _, _ in frames], [T for _, T, _ in frames])
         init = None if init is None else self._searched(init, frames)
-        previous, self._vi_try = self._vi_try, (self._map_start, None if init is None else init.scale)
-        if init is None or previous[0] != self._map_start or previous[1] is None \
+        previous, self._vi_try = self._vi_try, (self.map_start, None if init is None else init.scale)
+        if init is None or previous[0] != self.map_start or previous[1] is None \
                 or abs(init.scale / previous[1] - 1.0) > ic.init_agreement:
             return None  # the scale is trusted once a try with one more keyframe confirms it
         G = Sim3(init.R, np.zeros(3), init.scale)
@@ -490,14 +489,14 @@ class Odometry:
         if init.scale_sigma <= ic.max_scale_error:
             return init
         t = frames[-1][0]
-        _, after, failed = self._search_wait if self._search_wait[0] == self._map_start else (self._map_start, t, 0)
+        _, after, failed = self._search_wait if self._search_wait[0] == self.map_start else (self.map_start, t, 0)
         if init.scale_sigma <= ic.search_from_error and t >= after:
             found = self._search_scale(init, frames)
             if found is not None and found.scale_sigma <= ic.search_scale_error:
                 return found
             failed += 1  # the n-th search of this map that could not tell: the next waits n times search_backoff_s
             after = t + failed * ic.search_backoff_s
-        self._search_wait = (self._map_start, after, failed)
+        self._search_wait = (self.map_start, after, failed)
         return None
 
     def _search_scale(self, init: Initialisation, frames: list[tuple[float, np.ndarray, int | None]]
@@ -575,7 +574,7 @@ class Odometry:
         """The current map's keyframes, ascending (ids grow; culled ones leave gaps)."""
         out = []
         for k in reversed(self.keyframes):
-            if k < self._map_start:
+            if k < self.map_start:
                 break
             out.append(k)
         return out[::-1]
@@ -656,7 +655,7 @@ class Odometry:
                 self._recent = [*self._recent, _Frame(t_s, self._T.copy(), ids, uv)][-c.init_candidates:]
             return result
         frame, T_cur, inl, common, landmarks = made
-        self._young = self._map_start > 0
+        self._young = self.map_start > 0
         self.landmarks.update(landmarks)
         self._advance(t_s, T_cur)
         self._ref, self._recent = None, []
@@ -906,8 +905,7 @@ class Odometry:
         self._start_reference(_Frame(t_s, T.copy(), ids, uv))
         self._rays = {}
         self._first, self._first_poses = {}, {}
-        self._map_start = max(self.keyframes, default=-1) + 1
-        self._map_starts.append(self._map_start)
+        self._map_starts.append(max(self.keyframes, default=-1) + 1)
         self._tracked = []
         self.counts[LOST] += 1
         return OdometryResult(T.copy(), LOST, self._current, 0, np.zeros(0, np.int64))
@@ -982,8 +980,8 @@ class Odometry:
         s = float(np.median(z_old[both] / z_young[both]))
         R = T_old[:3, :3] @ kf.T_wc[:3, :3].T
         G = Sim3(R, T_old[:3, 3] - s * R @ kf.T_wc[:3, 3], s)
-        last, self._merge_try = self._merge_try, (self._map_start, G)
-        if last is None or last[0] != self._map_start or not self._agree(last[1], G, kf, float(np.median(z_old)),
+        last, self._merge_try = self._merge_try, (self.map_start, G)
+        if last is None or last[0] != self.map_start or not self._agree(last[1], G, kf, float(np.median(z_old)),
                                                                             config):
             return None
         keyframes = tuple(self._map_keyframes())
@@ -1055,7 +1053,7 @@ class Odometry:
     @property
     def map_start(self) -> int:
         """The current map's first keyframe id (the keyframes before it are earlier maps')."""
-        return self._map_start
+        return self._map_starts[-1]
 
     def _relocalised(self, t_s: float, ids: np.ndarray, uv: np.ndarray, rows: np.ndarray, lm: np.ndarray,
                      T_wc: np.ndarray, source: int) -> OdometryResult:
@@ -1105,7 +1103,7 @@ class Odometry:
         window = self._window(self._current)
         if k not in self.keyframes or not window or k >= window[0] - 2 * self.config.window or k in self._anchors:
             return False
-        return not (self.inertial is not None and self.vi is None and k >= self._map_start)
+        return not (self.inertial is not None and self.vi is None and k >= self.map_start)
 
     def cull(self, keyframes: Iterable[int]) -> None:
         """Forget ``keyframes`` (each :meth:`cullable`; a revisit, say, whose view older keyframes
@@ -1216,11 +1214,11 @@ class Odometry:
         if terms is not None:  # the IMU holds the scale; the gauge is the keyframe before the window
             observed = set(used)  # keyframes of an older map in the chain are held where they are
             used = sorted(observed | set(terms.ids))
-            fixed = {k for k in used if k not in window or k not in observed or k < self._map_start} or {used[0]}
+            fixed = {k for k in used if k not in window or k not in observed or k < self.map_start} or {used[0]}
             # a whole chain (initialisation, refinement): only the gauge's pose is held
             terms.fixed = fixed & set(terms.ids) - ({used[0]} if chain is not None else set())
         else:
-            fixed = {k for k in used if k not in window or k < self._map_start}
+            fixed = {k for k in used if k not in window or k < self.map_start}
             free = [k for k in used if k not in fixed]
             if not fixed and len(free) >= 2:
                 fixed, anchor = {free[0]}, (free[0], free[1])
@@ -1259,7 +1257,7 @@ class Odometry:
             if k not in members and (not outside or k < window[0] - 2 * self.config.window and k not in self._anchors):
                 continue
             sel = np.fromiter((int(j) in lm for j in kfr.ids), bool, len(kfr.ids))
-            if k < self._map_start:
+            if k < self.map_start:
                 sel[np.flatnonzero(sel)[~self._agreeing(kfr, kfr.ids[sel], kfr.uv[sel])]] = False
             kf_rows.append(np.full(sel.sum(), k))
             lm_rows.append(kfr.ids[sel])
@@ -1333,7 +1331,7 @@ class Odometry:
     def _states_about(self, kf: OdoKeyframe, placed: list) -> tuple[NavPoint | None, NavPoint | None]:
         """The solved states of keyframe ``kf`` and of the next keyframe of its map after the
         windows ``placed`` (None without the IMU's states, or with no windows)."""
-        if not placed or self.vi is None or kf.velocity is None or kf.id < self._map_start:
+        if not placed or self.vi is None or kf.velocity is None or kf.id < self.map_start:
             return None, None
         later = [k for k in self.keyframes.values() if k.id > kf.id and k.t_s > placed[-1][0]]
         nxt = min(later, key=lambda k: k.t_s) if later else None

@@ -30,6 +30,7 @@ from ..camera import Camera, GridFit
 from ..eventframe import EventFrames
 from ..events import Events
 from ..imu import ImuCalibration, ImuSamples
+from ..mapping.geometry import in_image
 from ..mapping.inertial import Inertial, InertialConfig
 from ..mapping.odometry import Odometry, OdometryConfig, OdometryResult
 from ..mapping.places import Places, PlacesConfig
@@ -330,8 +331,7 @@ class GeometricSource:
         ``near``, also those of the keyframes within ``near`` of it that it sees and did not track
         (:meth:`Odometry.keyframe_landmarks`)."""
         ids, uv, X = self.odometry.keyframe_landmarks(k, near)
-        cam = self.frames.camera
-        inside = (uv[:, 0] > -0.5) & (uv[:, 0] < cam.width - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < cam.height - 0.5)
+        inside = in_image(uv, self.frames.camera.width, self.frames.camera.height)
         ids, uv, X = ids[inside], uv[inside], X[inside]
         if not len(uv):
             return np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
