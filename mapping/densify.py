@@ -15,7 +15,11 @@ two sources agree). Then, in log depth, each pixel fuses two estimates by their 
   times more where fewer than three keyframes saw it. Their weight ``w`` is about the
   number of well-measured landmarks within the kernel;
 * the network's depth, with the error it shows on this keyframe: the robust spread of its
-  residuals at the landmarks, less the landmarks' own (``min_network_sigma`` at least).
+  residuals at the landmarks, less the landmarks' own (``min_network_sigma`` at least), taken
+  ``network_sigma_z`` standard errors above that (a spread measured on 50 landmarks is a sixth
+  uncertain, and the landmarks sit where the scene is textured: a network no better than a
+  constant, measured a little better by chance, would otherwise fill the pixels where it alone
+  speaks).
 
 So a weak network (its depth no better than the landmarks' spread) leaves the pixels near
 landmarks to them and speaks little elsewhere, and a strong one (an oracle's residuals are the
@@ -47,6 +51,7 @@ class DensifyConfig:
     min_weight: float = 0.5  # landmarks alone give a pixel depth where their kernel weight reaches this
     max_deviation: float = 4.0  # landmarks further than this many robust sigmas from the median log depth are dropped
     unverified_factor: float = 2.0  # a landmark fewer than three keyframes saw: its log-depth error times this
+    network_sigma_z: float = 2.0  # the network weighted at its error this many standard errors above the one measured
     near_keyframes: int = 3  # the landmarks of the keyframes this near that a keyframe sees but did not track join its own
 
 
@@ -83,6 +88,9 @@ def _splat(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray, weights: 
     total = np.bincount(idx, weights[ok] * values[ok], minlength=H * W).reshape(H, W)
     count = np.bincount(idx, weights[ok], minlength=H * W).reshape(H, W)
     return total, count
+
+
+_MAD_ERROR = 1.17  # the standard error of a normal sample's 1.4826 MAD, times sqrt(n), over its sigma
 
 
 def _robust_sigma(x: np.ndarray) -> float:
@@ -156,11 +164,14 @@ def correct_depth(net_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, config: 
     sl = config.landmark_sigma
     residual = log_z - np.log(scale * at[keep])  # its variance: the network's error and the landmarks'
     sn = float(np.sqrt(max(_robust_sigma(residual) ** 2 - sl**2, config.min_network_sigma**2)))
+    # measured at few landmarks it is uncertain: weighted at its upper bound (a network as good as a
+    # constant, measured a little better by chance at the textured pixels, does not fill the rest)
+    bound = sn * (1.0 + config.network_sigma_z * _MAD_ERROR / np.sqrt(keep.sum()))
     w, w_log_z = _kernel_sums((H, W), uv[keep], log_z, config.sigma_px, _weights(sigma, keep, config))
     with np.errstate(invalid="ignore", divide="ignore"):
         landmarks = np.where(w > 0, w_log_z / np.where(w > 0, w, 1.0), 0.0)
         network = np.log(scale * net)
-        prec_net = np.where(np.isfinite(network), 1.0 / sn**2, 0.0)
+        prec_net = np.where(np.isfinite(network), 1.0 / bound**2, 0.0)
         precision = w / sl**2 + prec_net
         fused = (w / sl**2 * landmarks + prec_net * np.nan_to_num(network)) / precision
     constant_sigma = max(_robust_sigma(log_z), sl)  # a constant depth's error on this keyframe

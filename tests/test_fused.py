@@ -581,6 +581,28 @@ def test_a_landmark_only_two_keyframes_saw_counts_for_less():
     assert rel(densify.landmark_depth(truth.shape, uv2, z2, sigma=sigma).depth) < 0.12
 
 
+def test_a_network_measured_on_few_landmarks_is_weighted_at_its_error_bound():
+    """A network whose error (log-depth noise) is 0.9 times a constant depth's: measured on 200
+    landmarks it is known to be better and fills every pixel. Measured on 15 it is as good by its
+    residuals, but ``network_sigma_z`` standard errors above them it is not: the pixels where it
+    alone would speak, far from the landmarks, are left empty (with the bound off, they are filled)."""
+    H, W = depth_scene()[0].shape
+    v, u = np.mgrid[0:H, 0:W]
+    for n, dense in ((200, True), (15, False)):
+        truth, _, uv, z, _ = depth_scene(n_landmarks=n)
+        spread = float(np.std(np.log(z)))
+        net = 0.4 * truth * np.exp(0.9 * spread * np.random.default_rng(1).normal(size=truth.shape))
+        out = densify.correct_depth(net, uv, z)
+        assert out.network_sigma < spread
+        plain = densify.correct_depth(net, uv, z, densify.DensifyConfig(network_sigma_z=0.0))
+        assert np.isfinite(plain.depth).all() and plain.network_sigma == out.network_sigma
+        assert np.isfinite(out.depth).all() == dense
+        if not dense:
+            dist = np.min(np.hypot(u[..., None] - uv[:, 0], v[..., None] - uv[:, 1]), axis=-1)
+            empty = np.isnan(out.depth)
+            assert empty.mean() > 0.05 and dist[empty].min() > dist[~empty].mean()
+
+
 def test_correct_depth_with_too_few_landmarks_leaves_the_scale_unmeasured():
     """Fewer than ``min_landmarks`` usable landmarks (here 4, and landmarks with invalid depth that
     do not count): the scale is NaN and the network depth is returned as it is, for the caller to
