@@ -49,7 +49,7 @@ class DensifyConfig:
     min_network_sigma: float = 0.01  # the network's log-depth error is learned per keyframe, at least this
     min_landmarks: int = 5  # fewer: the keyframe's scale cannot be measured
     min_weight: float = 0.5  # landmarks alone give a pixel depth where their kernel weight reaches this
-    max_deviation: float = 4.0  # landmarks further than this many robust sigmas from the median log depth are dropped
+    max_ratio: float = 20.0  # landmarks more than this many times nearer or farther than the median are dropped
     unverified_factor: float = 2.0  # a landmark fewer than three keyframes saw: its log-depth error times this
     network_sigma_z: float = 2.0  # the network weighted at its error this many standard errors above the one measured
     near_keyframes: int = 3  # the landmarks of the keyframes this near that a keyframe sees but did not track join its own
@@ -99,16 +99,18 @@ def _robust_sigma(x: np.ndarray) -> float:
 
 
 def _plausible(z: np.ndarray, config: DensifyConfig) -> np.ndarray:
-    """Finite positive depths within ``max_deviation`` robust sigmas (1.4826 MAD) of the median
-    log depth: a landmark triangulated from too little parallax lands near infinity (or behind)
-    and, spread by the kernel, would paint a whole region at that depth."""
+    """Finite positive depths within ``max_ratio`` times of the median (nearer or farther): a
+    landmark triangulated from too little parallax lands near infinity (or behind) and, spread by
+    the kernel, would paint a whole region at that depth. A bound on the ratio, not on the
+    landmarks' spread: a near object is few of a view's landmarks, and a gate at a few robust
+    sigmas of the log depth took it for an outlier (the box in the first views of
+    ``val_lowlight_room``, five times nearer than the room; the street's far facades); the
+    landmarks' own errors weigh the rest."""
     ok = np.isfinite(z) & (z > 0)
     if ok.sum() < 3:
         return ok
     logz = np.log(np.where(ok, z, 1.0))
-    med = np.median(logz[ok])
-    sigma = max(_robust_sigma(logz[ok]), 0.05)
-    return ok & (np.abs(logz - med) <= config.max_deviation * sigma)
+    return ok & (np.abs(logz - np.median(logz[ok])) <= np.log(config.max_ratio))
 
 
 def _kernel_sums(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray, sigma_px: float,

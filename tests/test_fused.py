@@ -542,6 +542,28 @@ def test_a_landmark_triangulated_near_infinity_does_not_paint_its_region():
         np.testing.assert_allclose(out.depth[iv, iu], truth[iv, iu], rtol=0.3)
 
 
+def test_a_near_object_seen_by_few_landmarks_keeps_its_depth():
+    """A box five times nearer than the room fills the bottom left quarter of the view and holds 10
+    of the 62 landmarks: a gate on the landmarks' spread would take them for outliers and paint the
+    box at the room's depth. Within ``max_ratio`` of the median they stay, and the box's depth is
+    theirs, from the landmarks alone and corrected (the network here is 50% noise, and knows no box)."""
+    truth, _, uv, z, _ = depth_scene()
+    net = 0.4 * truth * np.exp(0.5 * np.random.default_rng(1).normal(size=truth.shape))
+    box = np.zeros(truth.shape, bool)
+    box[22:, :30] = True
+    near = float(np.median(truth)) / 5.0
+    rng = np.random.default_rng(3)
+    inside = np.stack([rng.uniform(2, 26, 10), rng.uniform(25, 46, 10)], axis=1)
+    uv = np.concatenate([uv[~box[np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)]], inside])
+    iu, iv = np.rint(uv).astype(int).T
+    z = np.where(box, near, truth)[iv, iu] * (1 + 0.01 * rng.normal(size=len(uv)))
+    core = np.zeros_like(box)
+    core[32:42, 6:20] = True
+    for out in (densify.landmark_depth(truth.shape, uv, z), densify.correct_depth(net, uv, z)):
+        assert out.landmarks == len(z) == 62
+        assert np.median(np.abs(out.depth[core] / near - 1)) < 0.1
+
+
 def test_a_landmark_measured_from_little_parallax_counts_for_less():
     """Each landmark of the scene has a twin at its pixel 60% too far, triangulated from half a
     degree where the good ones had 30 (``log_depth_sigma``: a pixel's ray error over the angle, at
