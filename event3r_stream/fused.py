@@ -176,7 +176,7 @@ class FusedReconstruction:
             self.geo.add_imu(encoded.imu)
         r = self.geo.observe(t_s, encoded.frame)
         if self._steps is not None and self.geo.odometry.vi is None:  # a metric world smooths nothing
-            self._steps.add(t_s, r.status in PLACED, self.geo.odometry.gyro_bias)
+            self._steps.add(t_s, r.status in PLACED, self.geo.odometry.gyro_bias, self.geo.odometry.map_start)
         moved: tuple[int, ...] = ()
         if r.aligned is not None:
             self._align(r.aligned)
@@ -433,14 +433,25 @@ class FusedReconstruction:
     def smoothed(self, rows: np.ndarray) -> np.ndarray:
         """The run's trajectory ``rows`` (TUM, the windows' in order) with the windows' positions
         smoothed with the IMU (:mod:`~.mapping.smoothing`) where the odometry never made its world
-        metric; else as they are. For the stream's end: the windows' final poses."""
+        metric; else as they are. For the stream's end: the windows' final poses. A map started
+        after a loss that the smoothing took onto the first one's world (its own scale and offset)
+        is moved there with its keyframes and their pointmaps (``keyframes.h5``, the map)."""
         odo = self.geo.odometry
         if self._steps is None or odo.vi is not None or not len(rows):
             return rows
         out = np.array(rows, dtype=np.float64)
         sigma = odo.inertial.config.smooth_position_sigma * odo.unit_depth
         out[:, 1:4] = self._steps.smooth(out[:, 0], matrices(out)[:, :3, :3], out[:, 1:4], sigma)
+        if self.fmap is not None:  # (the pose graph is done with by then: only the map's poses move)
+            for start, G in self._steps.moved.items():
+                self.fmap.set_poses({k: G @ self.fmap.pose(k) for k in self._map_keyframes(start) if k in self.fmap})
         return out
+
+    def _map_keyframes(self, start: int) -> list[int]:
+        """The keyframes of the map whose first keyframe is ``start``."""
+        starts = self.geo.odometry.map_starts
+        later = [s for s in starts if s > start]
+        return [k for k in self.keyframes if start <= k < (later[0] if later else np.inf)]
 
     def _place(self, moved: Iterable[int]) -> None:
         """The map's keyframes among ``moved`` re-fused at their optimised poses."""

@@ -363,6 +363,10 @@ class FusionMap:
     def __contains__(self, kf: int) -> bool:
         return kf in self._keyframes
 
+    def pose(self, kf: int) -> Sim3:
+        """A keyframe's pose ``S_wk``."""
+        return self._keyframes[kf].pose
+
     def keyframe(self, kf: int) -> tuple[np.ndarray, np.ndarray, Sim3]:
         """``(pts, conf, pose)`` of a keyframe (its canonical pointmap, own frame; copies)."""
         k = self._keyframes[kf]

@@ -1055,6 +1055,11 @@ class Odometry:
         """The current map's first keyframe id (the keyframes before it are earlier maps')."""
         return self._map_starts[-1]
 
+    @property
+    def map_starts(self) -> tuple[int, ...]:
+        """Every map's first keyframe id, ascending (a map lost before its first keyframe repeats the next's)."""
+        return tuple(self._map_starts)
+
     def _relocalised(self, t_s: float, ids: np.ndarray, uv: np.ndarray, rows: np.ndarray, lm: np.ndarray,
                      T_wc: np.ndarray, source: int) -> OdometryResult:
         """Go on in the earlier map from pose ``T_wc``: tracks ``rows`` are landmarks ``lm``."""

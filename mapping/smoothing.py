@@ -22,9 +22,15 @@ metric frame turned like the visual world:
 * each window the visual odometry placed (PnP, a keyframe, the map's start) ``p_i = s c_i``, at
   ``smooth_position_sigma`` scene depths: loose, because the visual errors are a drift, correlated
   over many windows, not a white noise (the residuals' own spread, about a third of it, is tried
-  in EVALUATION.md and follows the visual drift again).
+  in EVALUATION.md and follows the visual drift again);
+* a map started after a loss has a scale of its own (the new map's first two keyframes set it)
+  and starts where the prediction put it: its windows are ``p_i = s_m c_i + o_m``, each later map
+  with its own offset ``o_m`` and, where two of its windows or more were placed and its scale
+  comes out measured, its own scale ``s_m`` (else the first map's). Each later map's similarity
+  onto the first one's world is kept (``WindowSteps.moved``): the reconstruction moves its
+  keyframes and pointmaps with its windows.
 
-The windows' positions become ``p_i / s`` (the visual world's unit is kept): the visual map for
+The windows' positions become ``p_i / s`` (the first map's unit is kept): the visual map for
 the slow motion, the IMU for the fast. Stretches are solved apart (one scale, gravity and bias
 each), so where one ends the next may start off by under the visual sigma (4 mm at 1 cm on the
 tests' analytic motion, where a window's own step is 1 mm at most). A stretch whose scale is not
@@ -43,6 +49,7 @@ import scipy.sparse.linalg as sparse_linalg
 
 from ..imu import GRAVITY
 from .inertial import Inertial, InertialConfig, acc_jacobian, tangent_basis
+from .sim3 import Sim3
 
 
 @dataclass(frozen=True)
@@ -75,43 +82,53 @@ def imu_step(inertial: Inertial, t0_s: float, t1_s: float, gyro_bias: np.ndarray
 
 class WindowSteps:
     """The windows of a run as the IMU saw them: each window's time, whether the visual odometry
-    measured its position, and the IMU step from the window before (kept as it comes: the IMU's
-    buffer forgets old samples, a step's dozen numbers stay)."""
+    measured its position, the map it belongs to, and the IMU step from the window before (kept as
+    it comes: the IMU's buffer forgets old samples, a step's dozen numbers stay)."""
 
     def __init__(self, inertial: Inertial):
         self.inertial = inertial
         self.times: list[float] = []
         self.measured: list[bool] = []
+        self.maps: list[int] = []
         self.steps: list[ImuStep | None] = []  # steps[i]: from window i - 1 to i (None first, or at a gap)
         self.smoothed = 0  # windows whose positions :meth:`smooth` set
+        self.moved: dict[int, Sim3] = {}  # map -> the similarity :meth:`smooth` took its world by
 
-    def add(self, t_s: float, measured: bool, gyro_bias: np.ndarray) -> None:
+    def add(self, t_s: float, measured: bool, gyro_bias: np.ndarray, map_id: int = 0) -> None:
         previous = self.times[-1] if self.times else None
         self.steps.append(None if previous is None else imu_step(self.inertial, previous, t_s, gyro_bias))
         self.times.append(t_s)
         self.measured.append(measured)
+        self.maps.append(map_id)
 
     def smooth(self, t_s: np.ndarray, R_wc: np.ndarray, centres: np.ndarray, sigma: float) -> np.ndarray:
         """The positions of the windows at ``t_s`` (with rotations ``R_wc`` (N, 3, 3) and
         positions ``centres`` (N, 3), in the world's unit) smoothed with the IMU, each stretch
-        by :func:`smooth_positions` (``sigma``: a measured position's error, world units).
-        Windows not added here keep theirs; :attr:`smoothed` counts those it set."""
+        by :func:`smooth_positions` (``sigma``: a measured position's error, world units), in
+        time order: a later map that a stretch takes onto an earlier one's world stays there in
+        the stretches after (:attr:`moved`: each such map's similarity). Windows not added here
+        keep theirs; :attr:`smoothed` counts those it set."""
         out = np.array(centres, dtype=np.float64)
-        self.smoothed = 0
+        self.smoothed, self.moved = 0, {}
         row = {t: i for i, t in enumerate(np.asarray(t_s, dtype=np.float64).tolist())}
         rows = [row.get(t) for t in self.times]
         joined = [i > 0 and step is not None and rows[i] is not None and rows[i - 1] is not None
                   for i, step in enumerate(self.steps)]
         cfg = self.inertial.config
         for piece in _stretches(self.times, joined, cfg.smooth_max_span_s):
+            r = np.array([rows[i] for i in piece])
+            maps = np.array([self.maps[i] for i in piece])
+            for m, G in self.moved.items():
+                out[r[maps == m]] = G.apply(out[r[maps == m]])
             if len(piece) < 2:
                 continue
-            r = [rows[i] for i in piece]
             steps = [self.steps[i] for i in piece[1:]]
-            found = smooth_positions(R_wc[r], out[r], np.array([self.measured[i] for i in piece]), steps, sigma, cfg)
+            found = smooth_positions(R_wc[r], out[r], np.array([self.measured[i] for i in piece]), steps, sigma, cfg,
+                                     maps)
             if found is not None:
-                out[r] = found
+                out[r] = found.positions
                 self.smoothed += len(r)
+                self.moved.update({m: G @ self.moved.get(m, Sim3.identity()) for m, G in found.maps.items()})
         return out
 
 
@@ -145,8 +162,8 @@ class _Rows:
             self.vals.append(v / sigma)
         self.rhs.append(rhs / sigma)
 
-    def solve(self, of: int) -> tuple[np.ndarray, float]:
-        """The least-squares solution and the standard error of unknown ``of`` (the stated
+    def solve(self, of: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """The least-squares solution and the standard errors of the unknowns ``of`` (the stated
         sigmas inflated by the fit's own residual, where it is larger)."""
         A = sparse.csr_matrix((self.vals, (self.rows, self.cols)), shape=(len(self.rhs), self.n))
         b = np.asarray(self.rhs)
@@ -155,34 +172,109 @@ class _Rows:
         As = A @ sparse.diags(1.0 / norms)
         lu = sparse_linalg.splu((As.T @ As).tocsc())
         x = lu.solve(As.T @ b) / norms
-        e = np.zeros(self.n)
-        e[of] = 1.0
-        variance = lu.solve(e)[of] / norms[of] ** 2
+        variance = np.array([lu.solve(np.eye(1, self.n, i).ravel())[i] / norms[i] ** 2 for i in of])
         dof = max(A.shape[0] - A.shape[1], 1)
         chi2 = float(np.sum((A @ x - b) ** 2)) / dof
-        return x, float(np.sqrt(max(chi2, 1.0) * max(variance, 0.0)))
+        return x, np.sqrt(max(chi2, 1.0) * np.maximum(variance, 0.0))
+
+
+@dataclass(frozen=True)
+class Smoothed:
+    """One stretch's window positions, in the unit of its first map, and the similarity that takes
+    each later map of the stretch onto the first (a map started after a loss has its own scale)."""
+
+    positions: np.ndarray  # (N, 3)
+    maps: dict[int, Sim3]
+
+
+@dataclass(frozen=True)
+class _Unknowns:
+    """Where a stretch's unknowns sit: ``[p_0, v_0, .. p_n, v_n]``, gravity (3 free, or 2 in its
+    tangent), one scale per map that measures its own, the accelerometer's bias (3), then an
+    offset (3) per map but the first."""
+
+    n: int
+    gravity: int  # 3, or 2
+    scale_of: dict[int, int]  # map -> the index of its scale among the scales
+    offset_of: dict[int, int]  # map -> the index of its offset among the offsets
+
+    @property
+    def scales(self) -> int:
+        return 6 * self.n + self.gravity
+
+    @property
+    def bias(self) -> int:
+        return self.scales + len(set(self.scale_of.values()))
+
+    @property
+    def offsets(self) -> int:
+        return self.bias + 3
+
+    @property
+    def size(self) -> int:
+        return self.offsets + 3 * len(self.offset_of)
 
 
 def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, steps: list[ImuStep],
-                     sigma: float, config: InertialConfig = InertialConfig()) -> np.ndarray | None:
+                     sigma: float, config: InertialConfig = InertialConfig(),
+                     maps: np.ndarray | None = None) -> Smoothed | None:
     """One stretch's window positions (see the module docstring): ``R_wc`` (N, 3, 3) and
     ``centres`` (N, 3) of its windows, ``measured`` (N,) those the visual odometry placed,
     ``steps[i]`` the IMU from window ``i`` to ``i + 1``; ``sigma``: a measured position's error
-    (world units). None where the stretch does not measure its scale or gravity."""
+    (world units); ``maps`` (N,): the map each window belongs to (one map if None). Every map
+    after the first has its own offset, and its own scale where it holds two placed windows or
+    more whose scale comes out measured; else the first's. None where the stretch does not
+    measure its (first map's) scale or gravity."""
     n = len(centres)
     if measured.sum() < config.smooth_min_windows:
         return None
+    maps = np.zeros(n, np.int64) if maps is None else np.asarray(maps)
+    present = list(dict.fromkeys(maps[measured].tolist()))  # in time order
+    first = present[0]
+    own = [m for m in present if m == first or int(np.sum(measured & (maps == m))) >= 2]
+    while True:
+        found = _solve(R_wc, centres, measured, steps, sigma, config, maps, present, own)
+        if found is None:
+            return None
+        x, at, scale, error = found
+        if not error[first] <= config.smooth_max_scale_error * scale[first]:
+            return None
+        weak = [m for m in own if m != first and not (scale[m] > 0 and error[m] <= config.smooth_max_scale_error
+                                                       * scale[m])]
+        if not weak:
+            break
+        own = [m for m in own if m not in weak]  # they take the first map's scale
     origin = centres[measured].mean(axis=0)
-    c = centres - origin
+    positions = x[:6 * n].reshape(n, 6)[:, :3] / scale[first] + origin
+    moved = {}
+    for m in present[1:]:
+        k = scale[m] / scale[first]
+        offset = x[at.offsets + 3 * at.offset_of[m]:at.offsets + 3 * at.offset_of[m] + 3] / scale[first]
+        moved[m] = Sim3(np.eye(3), (1.0 - k) * origin + offset, k)
+    return Smoothed(positions, moved)
+
+
+def _solve(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, steps: list[ImuStep], sigma: float,
+           config: InertialConfig, maps: np.ndarray, present: list[int], own: list[int]):
+    """The stretch's solve (gravity free, then twice on the sphere about the last direction):
+    ``(x, unknowns, scale per map, its standard error per map)``, or None where gravity is off or
+    nothing measures the scale."""
+    n = len(centres)
+    first = present[0]
+    scale_of = {m: own.index(m) if m in own else own.index(first) for m in present}
+    offset_of = {m: i for i, m in enumerate(present[1:])}
+    c = centres - centres[measured].mean(axis=0)
     g: np.ndarray | None = None
     s = 1.0
-    for _ in range(3):  # gravity free, then twice on the sphere about the last direction
-        system, i_s = _equations(R_wc, c, measured, steps, g, s * sigma, config.bias_acc_sigma)
+    for _ in range(3):
+        at = _Unknowns(n, 3 if g is None else 2, scale_of, offset_of)
+        system = _equations(R_wc, c, measured, steps, g, s * sigma, config.bias_acc_sigma, maps, at)
         try:
-            x, s_error = system.solve(i_s)
+            x, errors = system.solve([at.scales + i for i in range(len(own))])
         except RuntimeError:  # singular: nothing measures the scale (placed windows that did not move)
             return None
-        s = float(x[i_s])
+        scales = x[at.scales:at.scales + len(own)]
+        s = float(scales[own.index(first)])
         if not (s > 0 and np.isfinite(s)):
             return None
         if g is None:
@@ -192,21 +284,17 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
         else:
             g = g + tangent_basis(g) @ x[6 * n:6 * n + 2]
         g = GRAVITY * g / np.linalg.norm(g)
-    if s_error > config.smooth_max_scale_error * s:
-        return None
-    return x[:6 * n].reshape(n, 6)[:, :3] / s + origin
+    return (x, at, {m: float(scales[scale_of[m]]) for m in present},
+            {m: float(errors[scale_of[m]]) for m in present})
 
 
 def _equations(R_wc: np.ndarray, c: np.ndarray, measured: np.ndarray, steps: list[ImuStep],
-               g: np.ndarray | None, sigma: float, bias_sigma: float) -> tuple[_Rows, int]:
-    """The stretch's system and the index of its scale: unknowns ``[p_0, v_0, .. p_n, v_n]``,
-    then gravity (3, free, where ``g`` is None; else 2, its tangent about ``g``), the scale and
-    the accelerometer's bias (3, prior ``bias_sigma``); ``sigma``: a placed position's (metric)."""
-    n = len(c)
-    ng = 3 if g is None else 2
-    ig, i_s, ib = 6 * n, 6 * n + ng, 6 * n + ng + 1
+               g: np.ndarray | None, sigma: float, bias_sigma: float, maps: np.ndarray, at: _Unknowns) -> _Rows:
+    """The stretch's system (unknowns as ``at`` places them; gravity free where ``g`` is None,
+    else in its tangent about ``g``); ``sigma``: a placed position's (metric)."""
+    ig, ib = 6 * at.n, at.bias
     basis = None if g is None else tangent_basis(g)
-    system = _Rows(ib + 3)
+    system = _Rows(at.size)
     for i, st in enumerate(steps):
         dp, dv = R_wc[i] @ st.dp, R_wc[i] @ st.dv
         Jp, Jv = R_wc[i] @ st.Jp, R_wc[i] @ st.Jv
@@ -227,9 +315,13 @@ def _equations(R_wc: np.ndarray, c: np.ndarray, measured: np.ndarray, steps: lis
                 v_row += [(ig + k, Gv * basis[a, k]) for k in range(2)]
             system.add(p_row, p_rhs, st.sigma_p)
             system.add(v_row, v_rhs, st.sigma_v)
-    for i in np.flatnonzero(measured):
+    for i in np.flatnonzero(measured):  # p_i = s_m c_i (+ the map's offset, after the first)
+        m = int(maps[i])
         for a in range(3):
-            system.add([(6 * i + a, 1.0), (i_s, -c[i, a])], 0.0, sigma)
+            row = [(6 * i + a, 1.0), (at.scales + at.scale_of[m], -c[i, a])]
+            if m in at.offset_of:
+                row.append((at.offsets + 3 * at.offset_of[m] + a, -1.0))
+            system.add(row, 0.0, sigma)
     for k in range(3):
         system.add([(ib + k, 1.0)], 0.0, bias_sigma)
-    return system, i_s
+    return system

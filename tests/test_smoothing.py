@@ -63,9 +63,47 @@ def test_the_imu_gives_back_the_motion_that_the_visual_positions_drift_from():
     visual[lost] = visual[np.flatnonzero(lost)[0] - 1]
     inertial = _inertial(motion.imu(3.1, bias=BIAS, noise=ImuNoise(), seed=2))
     smoothed = smooth_positions(poses[:, :3, :3], visual, measured, _steps(inertial, TIMES), 0.01)
-    assert smoothed is not None
-    before, after = _error(visual, truth), _error(smoothed, truth)
+    assert smoothed is not None and smoothed.maps == {}
+    before, after = _error(visual, truth), _error(smoothed.positions, truth)
     assert after < before / 3, (before, after)
+
+
+def test_a_map_started_after_a_loss_keeps_its_own_scale_and_is_taken_onto_the_first():
+    """The visual positions lose their map at 1.5 s: the windows after belong to a second map, 30 %
+    larger in scale and started 5 cm off. One scale for both leaves the second map off; with a
+    scale and an offset of its own, the positions come near the truth, and the similarity that
+    takes the second map's world onto the first's is that of the truth (scale 1 / 1.3)."""
+    poses = np.stack([motion.pose(t) for t in TIMES])
+    truth = poses[:, :3, 3]
+    visual = _visual(truth, 0.0005)
+    later = TIMES >= 1.5
+    start = visual[np.flatnonzero(later)[0]]
+    visual[later] = start + 1.3 * (visual[later] - start) + np.array([0.05, -0.02, 0.0]) / SCALE
+    maps = np.where(later, 8, 0)
+    inertial = _inertial(motion.imu(3.1, bias=BIAS, noise=ImuNoise(), seed=2))
+    R, measured, steps = poses[:, :3, :3], np.ones(len(TIMES), bool), _steps(inertial, TIMES)
+    one = smooth_positions(R, visual, measured, steps, 0.01)
+    two = smooth_positions(R, visual, measured, steps, 0.01, maps=maps)
+    assert one is not None and two is not None and set(two.maps) == {8}
+    assert _error(two.positions, truth) < 0.3 * _error(one.positions, truth), (_error(one.positions, truth),
+                                                                              _error(two.positions, truth))
+    assert two.maps[8].s == pytest.approx(1 / 1.3, rel=0.05)
+    moved = two.maps[8].apply(visual[later])  # the second map in the first's world, as its windows now are
+    assert np.max(np.linalg.norm(moved - two.positions[later], axis=1)) < 0.01
+
+
+def test_a_later_map_with_one_placed_window_takes_the_first_maps_scale():
+    """A second map that placed one window before the stream ended cannot measure a scale: it
+    takes the first map's, with an offset of its own, and the solve goes through."""
+    poses = np.stack([motion.pose(t) for t in TIMES])
+    truth = poses[:, :3, 3]
+    visual = _visual(truth, 0.0005)
+    maps = np.zeros(len(TIMES), np.int64)
+    maps[-1] = 5
+    inertial = _inertial(motion.imu(3.1, bias=BIAS, noise=ImuNoise(), seed=2))
+    out = smooth_positions(poses[:, :3, :3], visual, np.ones(len(TIMES), bool), _steps(inertial, TIMES), 0.01,
+                           maps=maps)
+    assert out is not None and out.maps[5].s == 1.0
 
 
 def test_a_camera_that_does_not_accelerate_keeps_its_positions():
