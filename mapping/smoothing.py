@@ -25,10 +25,11 @@ metric frame turned like the visual world:
   in EVALUATION.md and follows the visual drift again);
 * a map started after a loss has a scale of its own (the new map's first two keyframes set it)
   and starts where the prediction put it: its windows are ``p_i = s_m c_i + o_m``, each later map
-  with its own offset ``o_m`` and, where two of its windows or more were placed and its scale
-  comes out measured, its own scale ``s_m`` (else the first map's). Each later map's similarity
-  onto the first one's world is kept (``WindowSteps.moved``): the reconstruction moves its
-  keyframes and pointmaps with its windows.
+  with a scale ``s_m`` and an offset ``o_m`` of its own, where two of its windows or more were
+  placed and its scale comes out measured (standard error under ``smooth_max_scale_error``);
+  a map that does not measure its scale measures nothing the IMU can use, and its windows are
+  carried by the IMU alone. Each later map's similarity onto the first one's world is kept
+  (``WindowSteps.moved``): the reconstruction moves its keyframes and pointmaps with its windows.
 
 The windows' positions become ``p_i / s`` (the first map's unit is kept): the visual map for
 the slow motion, the IMU for the fast. Stretches are solved apart (one scale, gravity and bias
@@ -190,8 +191,8 @@ class Smoothed:
 @dataclass(frozen=True)
 class _Unknowns:
     """Where a stretch's unknowns sit: ``[p_0, v_0, .. p_n, v_n]``, gravity (3 free, or 2 in its
-    tangent), one scale per map that measures its own, the accelerometer's bias (3), then an
-    offset (3) per map but the first."""
+    tangent), one scale per map, the accelerometer's bias (3), then an offset (3) per map but the
+    first."""
 
     n: int
     gravity: int  # 3, or 2
@@ -204,7 +205,7 @@ class _Unknowns:
 
     @property
     def bias(self) -> int:
-        return self.scales + len(set(self.scale_of.values()))
+        return self.scales + len(self.scale_of)
 
     @property
     def offsets(self) -> int:
@@ -222,9 +223,10 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
     ``centres`` (N, 3) of its windows, ``measured`` (N,) those the visual odometry placed,
     ``steps[i]`` the IMU from window ``i`` to ``i + 1``; ``sigma``: a measured position's error
     (world units); ``maps`` (N,): the map each window belongs to (one map if None). Every map
-    after the first has its own offset, and its own scale where it holds two placed windows or
-    more whose scale comes out measured; else the first's. None where the stretch does not
-    measure its (first map's) scale or gravity."""
+    after the first has a scale and an offset of its own, where it placed two windows or more and
+    that scale comes out measured; a map that does not measure its scale measures nothing the IMU
+    can use, and its windows are carried by the IMU alone (its map is not moved). None where the
+    stretch does not measure its (first map's) scale or gravity."""
     n = len(centres)
     if measured.sum() < config.smooth_min_windows:
         return None
@@ -233,7 +235,8 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
     first = present[0]
     own = [m for m in present if m == first or int(np.sum(measured & (maps == m))) >= 2]
     while True:
-        found = _solve(R_wc, centres, measured, steps, sigma, config, maps, present, own)
+        used = measured & np.isin(maps, own)
+        found = _solve(R_wc, centres, used, steps, sigma, config, maps, own)
         if found is None:
             return None
         x, at, scale, error = found
@@ -243,11 +246,11 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
                                                        * scale[m])]
         if not weak:
             break
-        own = [m for m in own if m not in weak]  # they take the first map's scale
-    origin = centres[measured].mean(axis=0)
+        own = [m for m in own if m not in weak]
+    origin = centres[used].mean(axis=0)
     positions = x[:6 * n].reshape(n, 6)[:, :3] / scale[first] + origin
     moved = {}
-    for m in present[1:]:
+    for m in own[1:]:
         k = scale[m] / scale[first]
         offset = x[at.offsets + 3 * at.offset_of[m]:at.offsets + 3 * at.offset_of[m] + 3] / scale[first]
         moved[m] = Sim3(np.eye(3), (1.0 - k) * origin + offset, k)
@@ -255,14 +258,15 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
 
 
 def _solve(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, steps: list[ImuStep], sigma: float,
-           config: InertialConfig, maps: np.ndarray, present: list[int], own: list[int]):
-    """The stretch's solve (gravity free, then twice on the sphere about the last direction):
+           config: InertialConfig, maps: np.ndarray, own: list[int]):
+    """The stretch's solve (gravity free, then twice on the sphere about the last direction), each
+    map of ``own`` (the first first) with its scale and, after the first, its offset:
     ``(x, unknowns, scale per map, its standard error per map)``, or None where gravity is off or
     nothing measures the scale."""
     n = len(centres)
-    first = present[0]
-    scale_of = {m: own.index(m) if m in own else own.index(first) for m in present}
-    offset_of = {m: i for i, m in enumerate(present[1:])}
+    first = own[0]
+    scale_of = {m: i for i, m in enumerate(own)}
+    offset_of = {m: i for i, m in enumerate(own[1:])}
     c = centres - centres[measured].mean(axis=0)
     g: np.ndarray | None = None
     s = 1.0
@@ -274,7 +278,7 @@ def _solve(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, steps: l
         except RuntimeError:  # singular: nothing measures the scale (placed windows that did not move)
             return None
         scales = x[at.scales:at.scales + len(own)]
-        s = float(scales[own.index(first)])
+        s = float(scales[0])
         if not (s > 0 and np.isfinite(s)):
             return None
         if g is None:
@@ -284,8 +288,7 @@ def _solve(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, steps: l
         else:
             g = g + tangent_basis(g) @ x[6 * n:6 * n + 2]
         g = GRAVITY * g / np.linalg.norm(g)
-    return (x, at, {m: float(scales[scale_of[m]]) for m in present},
-            {m: float(errors[scale_of[m]]) for m in present})
+    return x, at, {m: float(scales[i]) for m, i in scale_of.items()}, {m: float(errors[i]) for m, i in scale_of.items()}
 
 
 def _equations(R_wc: np.ndarray, c: np.ndarray, measured: np.ndarray, steps: list[ImuStep],

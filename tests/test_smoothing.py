@@ -92,18 +92,25 @@ def test_a_map_started_after_a_loss_keeps_its_own_scale_and_is_taken_onto_the_fi
     assert np.max(np.linalg.norm(moved - two.positions[later], axis=1)) < 0.01
 
 
-def test_a_later_map_with_one_placed_window_takes_the_first_maps_scale():
-    """A second map that placed one window before the stream ended cannot measure a scale: it
-    takes the first map's, with an offset of its own, and the solve goes through."""
+def test_a_later_map_with_one_placed_window_is_left_to_the_imu():
+    """A second map that placed one window before the stream ended cannot measure its scale: its
+    window counts as not placed (the IMU carries it from the first map's last), the solve goes
+    through, and no similarity is given for that map."""
     poses = np.stack([motion.pose(t) for t in TIMES])
     truth = poses[:, :3, 3]
     visual = _visual(truth, 0.0005)
     maps = np.zeros(len(TIMES), np.int64)
     maps[-1] = 5
+    wrong = visual.copy()
+    wrong[-1] += 0.2  # a map's first window anywhere: it does not pull the others
     inertial = _inertial(motion.imu(3.1, bias=BIAS, noise=ImuNoise(), seed=2))
-    out = smooth_positions(poses[:, :3, :3], visual, np.ones(len(TIMES), bool), _steps(inertial, TIMES), 0.01,
-                           maps=maps)
-    assert out is not None and out.maps[5].s == 1.0
+    R, measured, steps = poses[:, :3, :3], np.ones(len(TIMES), bool), _steps(inertial, TIMES)
+    out = smooth_positions(R, wrong, measured, steps, 0.01, maps=maps)
+    alone = measured.copy()
+    alone[-1] = False
+    ref = smooth_positions(R, visual, alone, steps, 0.01)
+    assert out is not None and out.maps == {}
+    np.testing.assert_allclose(out.positions, ref.positions, atol=1e-9)
 
 
 def test_a_camera_that_does_not_accelerate_keeps_its_positions():
