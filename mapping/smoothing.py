@@ -27,8 +27,9 @@ metric frame turned like the visual world:
   and starts where the prediction put it: its windows are ``p_i = s_m c_i + o_m``, each later map
   with a scale ``s_m`` and an offset ``o_m`` of its own, where two of its windows or more were
   placed and its scale comes out measured (standard error under ``smooth_max_scale_error``);
-  a map that does not measure its scale measures nothing the IMU can use, and its windows are
-  carried by the IMU alone. Each later map's similarity onto the first one's world is kept
+  a map that does not measure its scale measures nothing the IMU can use: its windows are
+  carried by the IMU alone, and the map follows them by the mean of its placed windows' shifts.
+  Each later map's similarity onto the first one's world is kept
   (``WindowSteps.moved``): the reconstruction moves its keyframes and pointmaps with its windows.
 
 The windows' positions become ``p_i / s`` (the first map's unit is kept): the visual map for
@@ -225,7 +226,8 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
     (world units); ``maps`` (N,): the map each window belongs to (one map if None). Every map
     after the first has a scale and an offset of its own, where it placed two windows or more and
     that scale comes out measured; a map that does not measure its scale measures nothing the IMU
-    can use, and its windows are carried by the IMU alone (its map is not moved). None where the
+    can use: its windows are carried by the IMU alone, and its map is shifted by the mean of its
+    placed windows' shifts (``maps``: a translation). None where the
     stretch does not measure its (first map's) scale or gravity."""
     n = len(centres)
     if measured.sum() < config.smooth_min_windows:
@@ -254,6 +256,10 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
         k = scale[m] / scale[first]
         offset = x[at.offsets + 3 * at.offset_of[m]:at.offsets + 3 * at.offset_of[m] + 3] / scale[first]
         moved[m] = Sim3(np.eye(3), (1.0 - k) * origin + offset, k)
+    for m in present:  # left to the IMU: moved by the mean of its placed windows' shifts
+        placed = measured & (maps == m)
+        if m not in own:
+            moved[m] = Sim3(np.eye(3), (positions[placed] - centres[placed]).mean(axis=0), 1.0)
     return Smoothed(positions, moved)
 
 

@@ -95,7 +95,7 @@ def test_a_map_started_after_a_loss_keeps_its_own_scale_and_is_taken_onto_the_fi
 def test_a_later_map_with_one_placed_window_is_left_to_the_imu():
     """A second map that placed one window before the stream ended cannot measure its scale: its
     window counts as not placed (the IMU carries it from the first map's last), the solve goes
-    through, and no similarity is given for that map."""
+    through, and that map is shifted to where its window went."""
     poses = np.stack([motion.pose(t) for t in TIMES])
     truth = poses[:, :3, 3]
     visual = _visual(truth, 0.0005)
@@ -109,8 +109,9 @@ def test_a_later_map_with_one_placed_window_is_left_to_the_imu():
     alone = measured.copy()
     alone[-1] = False
     ref = smooth_positions(R, visual, alone, steps, 0.01)
-    assert out is not None and out.maps == {}
+    assert out is not None and set(out.maps) == {5} and out.maps[5].s == 1.0
     np.testing.assert_allclose(out.positions, ref.positions, atol=1e-9)
+    np.testing.assert_allclose(out.maps[5].apply(wrong[-1]), out.positions[-1], atol=1e-9)
 
 
 def test_a_camera_that_does_not_accelerate_keeps_its_positions():
