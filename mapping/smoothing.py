@@ -226,9 +226,9 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
     (world units); ``maps`` (N,): the map each window belongs to (one map if None). Every map
     after the first has a scale and an offset of its own, where it placed two windows or more and
     that scale comes out measured; a map that does not measure its scale measures nothing the IMU
-    can use: its windows are carried by the IMU alone, and its map is shifted by the mean of its
-    placed windows' shifts (``maps``: a translation). None where the
-    stretch does not measure its (first map's) scale or gravity."""
+    can use: its windows are carried by the IMU alone, and its similarity is a translation, the
+    mean of its placed windows' shifts. None where the stretch does not measure its (first map's)
+    scale or gravity."""
     n = len(centres)
     if measured.sum() < config.smooth_min_windows:
         return None
@@ -244,8 +244,8 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
         x, at, scale, error = found
         if not error[first] <= config.smooth_max_scale_error * scale[first]:
             return None
-        weak = [m for m in own if m != first and not (scale[m] > 0 and error[m] <= config.smooth_max_scale_error
-                                                       * scale[m])]
+        limit = config.smooth_max_scale_error
+        weak = [m for m in own[1:] if not (scale[m] > 0 and error[m] <= limit * scale[m])]
         if not weak:
             break
         own = [m for m in own if m not in weak]
@@ -256,10 +256,9 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
         k = scale[m] / scale[first]
         offset = x[at.offsets + 3 * at.offset_of[m]:at.offsets + 3 * at.offset_of[m] + 3] / scale[first]
         moved[m] = Sim3(np.eye(3), (1.0 - k) * origin + offset, k)
-    for m in present:  # left to the IMU: moved by the mean of its placed windows' shifts
+    for m in (m for m in present if m not in own):  # left to the IMU
         placed = measured & (maps == m)
-        if m not in own:
-            moved[m] = Sim3(np.eye(3), (positions[placed] - centres[placed]).mean(axis=0), 1.0)
+        moved[m] = Sim3(np.eye(3), (positions[placed] - centres[placed]).mean(axis=0), 1.0)
     return Smoothed(positions, moved)
 
 
@@ -270,7 +269,6 @@ def _solve(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, steps: l
     ``(x, unknowns, scale per map, its standard error per map)``, or None where gravity is off or
     nothing measures the scale."""
     n = len(centres)
-    first = own[0]
     scale_of = {m: i for i, m in enumerate(own)}
     offset_of = {m: i for i, m in enumerate(own[1:])}
     c = centres - centres[measured].mean(axis=0)
