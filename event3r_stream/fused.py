@@ -444,14 +444,8 @@ class FusedReconstruction:
         out[:, 1:4] = self._steps.smooth(out[:, 0], matrices(out)[:, :3, :3], out[:, 1:4], sigma)
         if self.fmap is not None:  # (the pose graph is done with by then: only the map's poses move)
             for start, G in self._steps.moved.items():
-                self.fmap.set_poses({k: G @ self.fmap.pose(k) for k in self._map_keyframes(start) if k in self.fmap})
+                self.fmap.set_poses({k: G @ self.fmap.pose(k) for k in self.fmap.keyframes if odo.map_of(k) == start})
         return out
-
-    def _map_keyframes(self, start: int) -> list[int]:
-        """The keyframes of the map whose first keyframe is ``start``."""
-        starts = self.geo.odometry.map_starts
-        later = [s for s in starts if s > start]
-        return [k for k in self.keyframes if start <= k < (later[0] if later else np.inf)]
 
     def _place(self, moved: Iterable[int]) -> None:
         """The map's keyframes among ``moved`` re-fused at their optimised poses."""

@@ -1055,10 +1055,9 @@ class Odometry:
         """The current map's first keyframe id (the keyframes before it are earlier maps')."""
         return self._map_starts[-1]
 
-    @property
-    def map_starts(self) -> tuple[int, ...]:
-        """Every map's first keyframe id, ascending (a map lost before its first keyframe repeats the next's)."""
-        return tuple(self._map_starts)
+    def map_of(self, k: int) -> int:
+        """The first keyframe id of keyframe ``k``'s map (``map_start`` while that map was current)."""
+        return self._map_starts[bisect.bisect_right(self._map_starts, k) - 1]
 
     def _relocalised(self, t_s: float, ids: np.ndarray, uv: np.ndarray, rows: np.ndarray, lm: np.ndarray,
                      T_wc: np.ndarray, source: int) -> OdometryResult:
@@ -1448,9 +1447,7 @@ class Odometry:
             return []
         order = list(self.keyframes)
         i = order.index(k)
-        same_map = bisect.bisect_right(self._map_starts, k)  # maps whose first keyframe is k's or older
-        return [m for m in order[max(0, i - near):i + near + 1]
-                if m != k and bisect.bisect_right(self._map_starts, m) == same_map]
+        return [m for m in order[max(0, i - near):i + near + 1] if m != k and self.map_of(m) == self.map_of(k)]
 
     def parallax(self, k: int, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """How well the landmarks ``ids`` are measured about keyframe ``k``: the widest angle (rad)

@@ -121,7 +121,8 @@ class WindowSteps:
             r = np.array([rows[i] for i in piece])
             maps = np.array([self.maps[i] for i in piece])
             for m, G in self.moved.items():
-                out[r[maps == m]] = G.apply(out[r[maps == m]])
+                on = r[maps == m]
+                out[on] = G.apply(out[on])
             if len(piece) < 2:
                 continue
             steps = [self.steps[i] for i in piece[1:]]
@@ -242,10 +243,10 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
         if found is None:
             return None
         x, at, scale, error = found
-        if not error[first] <= config.smooth_max_scale_error * scale[first]:
+        measures = {m: scale[m] > 0 and error[m] <= config.smooth_max_scale_error * scale[m] for m in own}
+        if not measures[first]:
             return None
-        limit = config.smooth_max_scale_error
-        weak = [m for m in own[1:] if not (scale[m] > 0 and error[m] <= limit * scale[m])]
+        weak = [m for m in own[1:] if not measures[m]]
         if not weak:
             break
         own = [m for m in own if m not in weak]
