@@ -21,6 +21,19 @@ two sources agree). Then, in log depth, each pixel fuses two estimates by their 
   constant, measured a little better by chance, would otherwise fill the pixels where it alone
   speaks).
 
+Between landmarks, what the kernel spreads is a blend of two guesses: the landmarks' own depth,
+and the network's depth corrected by the landmarks' residuals (CNN-SLAM: the network's shape, the
+landmarks' offset). Which serves a keyframe is measured on it, not set: the blend's share
+(``residual_shares``) is the one whose leave-one-out prediction of each landmark from the others
+errs least. A network that knows the scene's shape takes the residuals; one that paints a layout
+leaves the landmarks' depth.
+
+Where no landmark is near (their kernel count under ``min_weight``) the network's error is not
+measured at all: the landmarks sit on texture, and a network's errors on the blank walls and
+floors between them are its largest (a room seen rolled: its near floor painted as the far
+wall). There its depth is kept only where its error bound is under ``network_alone_ratio`` of a
+constant depth's.
+
 So a weak network (its depth no better than the landmarks' spread) leaves the pixels near
 landmarks to them and speaks little elsewhere, and a strong one (an oracle's residuals are the
 landmarks' noise) gives the whole keyframe its depth. A pixel whose fused error is no better
@@ -31,6 +44,7 @@ network sigma)^2``).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +67,10 @@ class DensifyConfig:
     unverified_factor: float = 2.0  # a landmark fewer than three keyframes saw: its log-depth error times this
     network_sigma_z: float = 2.0  # the network weighted at its error this many standard errors above the one measured
     near_keyframes: int = 3  # the landmarks of the keyframes this near that a keyframe sees but did not track join its own
+    residual_shares: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)  # between landmarks, the shares of the
+    # network corrected by their residuals (against their own depth) tried per keyframe, by leave-one-out ((0,): never)
+    network_alone_ratio: float = 0.7  # where no landmark is near, the network's depth only where its error bound is
+    # under this share of a constant depth's (1: wherever it beats a constant)
 
 
 @dataclass(frozen=True)
@@ -64,6 +82,7 @@ class CorrectedDepth:
     scale: float  # landmark depth / network depth (NaN when it could not be measured)
     landmarks: int
     network_sigma: float = float("nan")  # the network's log-depth error on this keyframe (NaN: not measured)
+    residual_share: float = 0.0  # between landmarks: the share of the network corrected by their residuals
 
 
 def log_depth_sigma(parallax: np.ndarray, focal_px: float, config: DensifyConfig = DensifyConfig(),
@@ -169,18 +188,61 @@ def correct_depth(net_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, config: 
     # measured at few landmarks it is uncertain: weighted at its upper bound (a network as good as a
     # constant, measured a little better by chance at the textured pixels, does not fill the rest)
     bound = sn * (1.0 + config.network_sigma_z * _MAD_ERROR / np.sqrt(keep.sum()))
-    w, w_log_z = _kernel_sums((H, W), uv[keep], log_z, config.sigma_px, _weights(sigma, keep, config))
+    weights = _weights(sigma, keep, config)
+    w, w_log_z = _kernel_sums((H, W), uv[keep], log_z, config.sigma_px, weights)
+    _, w_residual = _kernel_sums((H, W), uv[keep], residual, config.sigma_px, weights)
+    share = _residual_share(w, w_log_z, w_residual, uv[keep], log_z, residual,
+                            np.ones(keep.sum()) if weights is None else weights, config)
     with np.errstate(invalid="ignore", divide="ignore"):
-        landmarks = np.where(w > 0, w_log_z / np.where(w > 0, w, 1.0), 0.0)
+        safe = np.where(w > 0, w, 1.0)
         network = np.log(scale * net)
-        prec_net = np.where(np.isfinite(network), 1.0 / bound**2, 0.0)
+        has_net = np.isfinite(network)
+        own = np.where(w > 0, w_log_z / safe, 0.0)
+        corrected = np.nan_to_num(network) + np.where(w > 0, w_residual / safe, 0.0)
+        landmarks = np.where(has_net, share * corrected + (1.0 - share) * own, own)
+        prec_net = np.where(has_net, 1.0 / bound**2, 0.0)
         precision = w / sl**2 + prec_net
         fused = (w / sl**2 * landmarks + prec_net * np.nan_to_num(network)) / precision
     constant_sigma = max(_robust_sigma(log_z), sl)  # a constant depth's error on this keyframe
     ok = precision >= 1.0 / constant_sigma**2
+    near = _kernel_sums((H, W), uv[keep], log_z, config.sigma_px)[0] >= config.min_weight
+    ok &= near | (bound <= config.network_alone_ratio * constant_sigma)
     depth = np.where(ok, np.exp(np.where(ok, fused, 0.0)), np.nan)
     conf = np.where(ok, 1.0 + sl**2 * precision, 0.0)
-    return CorrectedDepth(depth, conf, scale, int(keep.sum()), sn)
+    return CorrectedDepth(depth, conf, scale, int(keep.sum()), sn, share)
+
+
+@functools.lru_cache(maxsize=8)
+def _own_weight(sigma_px: float) -> float:
+    """A point's own weight at its pixel in :func:`_kernel_sums` (the discrete kernel's peak, normalised)."""
+    delta = np.zeros((1, 1))
+    delta[0, 0] = 1.0
+    return float(gaussian_filter(np.pad(delta, int(4 * sigma_px) + 1), sigma_px, mode="constant").max()
+                 * 2 * np.pi * sigma_px * sigma_px)
+
+
+def _residual_share(w: np.ndarray, w_log_z: np.ndarray, w_residual: np.ndarray, uv: np.ndarray,
+                    log_z: np.ndarray, residual: np.ndarray, weights: np.ndarray, config: DensifyConfig) -> float:
+    """The share of ``residual_shares`` whose blend predicts each landmark best from the others
+    (leave-one-out, mean absolute log error over the landmarks with neighbours in the kernel):
+    its own contribution taken out of the kernel sums ``w``, ``w_log_z`` and ``w_residual`` at
+    its pixel ``uv``. The first share where too few landmarks have neighbours."""
+    H, W = w.shape
+    u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)  # (those outside are not in the sums)
+    at = (np.clip(v, 0, H - 1), np.clip(u, 0, W - 1))
+    own = _own_weight(config.sigma_px) * weights
+    rest = w[at] - own
+    ok = inside & (rest > 0.05 * float(np.median(weights)))
+    shares = config.residual_shares
+    if ok.sum() < config.min_landmarks or len(shares) < 2:
+        return float(shares[0])
+    rest = rest[ok]
+    depth = (w_log_z[at][ok] - (own * log_z)[ok]) / rest
+    network = log_z[ok] - residual[ok]  # the (scaled) network's log depth at the landmark
+    corrected = network + (w_residual[at][ok] - (own * residual)[ok]) / rest
+    errors = [float(np.mean(np.abs(a * corrected + (1.0 - a) * depth - log_z[ok]))) for a in shares]
+    return float(shares[int(np.argmin(errors))])
 
 
 def to_pointmap(corrected: CorrectedDepth, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

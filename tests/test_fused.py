@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from scipy.ndimage import gaussian_filter
 
 import frontend_scenes as fs
 from event3r_stream.assembly import build_reconstruction
@@ -607,22 +608,74 @@ def test_a_network_measured_on_few_landmarks_is_weighted_at_its_error_bound():
     """A network whose error (log-depth noise) is 0.9 times a constant depth's: measured on 200
     landmarks it is known to be better and fills every pixel. Measured on 15 it is as good by its
     residuals, but ``network_sigma_z`` standard errors above them it is not: the pixels where it
-    alone would speak, far from the landmarks, are left empty (with the bound off, they are filled)."""
+    alone would speak, far from the landmarks, are left empty (with the bound off, they are filled).
+    (The gate on the network alone, ``network_alone_ratio``, is opened here: it has its own test.)"""
     H, W = depth_scene()[0].shape
     v, u = np.mgrid[0:H, 0:W]
+    config = densify.DensifyConfig(network_alone_ratio=1.0)
     for n, dense in ((200, True), (15, False)):
         truth, _, uv, z, _ = depth_scene(n_landmarks=n)
         spread = float(np.std(np.log(z)))
         net = 0.4 * truth * np.exp(0.9 * spread * np.random.default_rng(1).normal(size=truth.shape))
-        out = densify.correct_depth(net, uv, z)
+        out = densify.correct_depth(net, uv, z, config)
         assert out.network_sigma < spread
-        plain = densify.correct_depth(net, uv, z, densify.DensifyConfig(network_sigma_z=0.0))
+        plain = densify.correct_depth(net, uv, z, replace(config, network_sigma_z=0.0))
         assert np.isfinite(plain.depth).all() and plain.network_sigma == out.network_sigma
         assert np.isfinite(out.depth).all() == dense
         if not dense:
             dist = np.min(np.hypot(u[..., None] - uv[:, 0], v[..., None] - uv[:, 1]), axis=-1)
             empty = np.isnan(out.depth)
             assert empty.mean() > 0.05 and dist[empty].min() > dist[~empty].mean()
+
+
+def test_between_landmarks_a_network_that_knows_the_shape_is_corrected_by_their_residuals():
+    """Between landmarks the kernel spreads a blend of their own depth and the network's corrected
+    by their residuals, its share picked per keyframe by leave-one-out at the landmarks. A network
+    with the scene's shape, off by a smooth 30 % tilt across the view, takes most of it, and between
+    the landmarks (3 to 8 px from the nearest) errs under 0.75 times as much as the landmarks' depth
+    spread alone. Networks that know nothing of the scene (smooth random layouts, or noise) take a
+    quarter at most."""
+    truth, _, uv, z, _ = depth_scene(n_landmarks=40)
+    H, W = truth.shape
+    v, u = np.mgrid[0:H, 0:W]
+    dist = np.min(np.hypot(u[..., None] - uv[:, 0], v[..., None] - uv[:, 1]), axis=-1)
+    between = (dist > 3) & (dist < 8)
+    shaped = 0.4 * truth * np.exp(0.3 * u / W)
+    out = densify.correct_depth(shaped, uv, z)
+    alone = densify.correct_depth(shaped, uv, z, densify.DensifyConfig(residual_shares=(0.0,)))
+    assert out.residual_share >= 0.5 and alone.residual_share == 0.0
+    both = between & np.isfinite(out.depth) & np.isfinite(alone.depth)
+    assert both.sum() > 0.9 * between.sum()
+    rel = lambda d: float(np.median(np.abs(d[both] / truth[both] - 1)))  # noqa: E731
+    assert rel(out.depth) < 0.75 * rel(alone.depth)
+    for seed in range(4):
+        field = gaussian_filter(np.random.default_rng(seed).normal(size=truth.shape), 8.0)
+        layout = 0.4 * float(np.median(truth)) * np.exp(0.5 * field / np.abs(field).max())
+        assert densify.correct_depth(layout, uv, z).residual_share <= 0.25
+    noise = 0.4 * truth * np.exp(0.5 * np.random.default_rng(1).normal(size=truth.shape))
+    assert densify.correct_depth(noise, uv, z).residual_share <= 0.25
+
+
+def test_the_network_alone_where_no_landmark_is_near_must_be_well_under_a_constant():
+    """Where no landmark is near (the scene's top right corner, their kernel count under
+    ``min_weight``) the network's error is not measured, and a network's largest errors are on the
+    blank surfaces between landmarks: its depth is kept there only where its error bound is under
+    ``network_alone_ratio`` of a constant depth's. A network at 0.8 of the landmarks' log-depth
+    spread by its residuals leaves those pixels empty (and fills them with the ratio at 1); one at
+    a twentieth fills them."""
+    truth, _, uv, z, _ = depth_scene(n_landmarks=200)
+    alone = densify._kernel_sums(truth.shape, uv, np.log(z), densify.DensifyConfig().sigma_px)[0] \
+        < densify.DensifyConfig().min_weight
+    assert alone.sum() > 50
+    spread = float(np.std(np.log(z)))
+    noise = np.random.default_rng(1).normal(size=truth.shape)
+    weak = 0.4 * truth * np.exp(0.8 * spread * noise)
+    out = densify.correct_depth(weak, uv, z)
+    assert np.isnan(out.depth[alone]).all() and np.all(out.conf[alone] == 0) and np.isfinite(out.depth[~alone]).all()
+    opened = densify.correct_depth(weak, uv, z, densify.DensifyConfig(network_alone_ratio=1.0))
+    assert np.isfinite(opened.depth).all()
+    good = densify.correct_depth(0.4 * truth * np.exp(0.05 * spread * noise), uv, z)
+    assert np.isfinite(good.depth).all()
 
 
 def test_correct_depth_with_too_few_landmarks_leaves_the_scale_unmeasured():
