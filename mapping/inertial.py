@@ -82,6 +82,8 @@ class InertialConfig:
     smooth_max_span_s: float = 10.0  # ... over stretches this long at most (one scale, gravity and bias each)
     smooth_min_windows: int = 10  # ... holding at least this many visually placed windows
     smooth_max_scale_error: float = 0.5  # ... whose scale's standard error is under this share
+    smooth_held_tolerance: float = 0.5  # ... else solved at held scales, taken where their positions agree within
+    # this share of the position sigma (a camera that does not accelerate; 0: never)
     fit_gyro_bias: bool = True  # before the initialisation, the gyro bias fitted to the bearings' rotations while a
     bias_fit_s: float = 2.0  # map waits for parallax (a prior of rotation_rate_sigma), over this many seconds of them,
     bias_fit_min_s: float = 0.5  # used once the wait has lasted this long (a translating camera starts its map sooner)

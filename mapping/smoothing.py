@@ -36,9 +36,12 @@ The windows' positions become ``p_i / s`` (the first map's unit is kept): the vi
 the slow motion, the IMU for the fast. Stretches are solved apart (one scale, gravity and bias
 each), so where one ends the next may start off by under the visual sigma (4 mm at 1 cm on the
 tests' analytic motion, where a window's own step is 1 mm at most). A stretch whose scale is not
-measured (a camera that does not accelerate: any scale explains its IMU; its standard error over
-``smooth_max_scale_error``) or whose free gravity is off by over ``max_gravity_error`` keeps its
-positions.
+measured (its standard error over ``smooth_max_scale_error``: any scale explains its IMU) is
+solved again with the scale held, at a decade of values about a metre per world unit
+(``HELD_SCALES``): a camera that does not accelerate (a slider) gives the same positions at all
+of them, a straight constant-speed line whatever the scale, and they are taken (at the middle
+value) where they agree within ``smooth_held_tolerance`` of the position sigma; else, or where
+the free gravity is off by over ``max_gravity_error``, the stretch keeps its positions.
 """
 
 from __future__ import annotations
@@ -52,6 +55,9 @@ import scipy.sparse.linalg as sparse_linalg
 from ..imu import GRAVITY
 from .inertial import Inertial, InertialConfig, acc_jacobian, tangent_basis
 from .sim3 import Sim3
+
+HELD_SCALES = (0.5, float(np.sqrt(0.5 * 5.0)), 5.0)  # metres per world unit (its first map's median scene
+# depth): a decade, the low, the middle (taken) and the high, at which an unmeasured scale is held
 
 
 @dataclass(frozen=True)
@@ -237,15 +243,18 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
     present = list(dict.fromkeys(maps[measured].tolist()))  # in time order
     first = present[0]
     own = [m for m in present if m == first or int(np.sum(measured & (maps == m))) >= 2]
+    held = None
     while True:
         used = measured & np.isin(maps, own)
-        found = _solve(R_wc, centres, used, steps, sigma, config, maps, own)
-        if found is None:
-            return None
-        x, at, scale, error = found
-        measures = {m: scale[m] > 0 and error[m] <= config.smooth_max_scale_error * scale[m] for m in own}
-        if not measures[first]:
-            return None
+        found = _solve(R_wc, centres, used, steps, sigma, config, maps, own, held)
+        if found is not None:
+            x, at, scale, error = found
+            measures = {m: scale[m] > 0 and error[m] <= config.smooth_max_scale_error * scale[m] for m in own}
+        if found is None or not measures[first]:  # (a free scale that came out not positive either)
+            if held is not None or not _scale_free(R_wc, centres, used, steps, sigma, config, maps, own):
+                return None
+            held = HELD_SCALES[1]
+            continue
         weak = [m for m in own[1:] if not measures[m]]
         if not weak:
             break
@@ -263,12 +272,28 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
     return Smoothed(positions, moved)
 
 
+def _scale_free(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, steps: list[ImuStep], sigma: float,
+                config: InertialConfig, maps: np.ndarray, own: list[int]) -> bool:
+    """Whether the stretch's positions (in world units) come out the same, within
+    ``smooth_held_tolerance`` of ``sigma`` (RMS), with the first map's scale held at the low and the
+    high of :data:`HELD_SCALES`: its IMU measures no acceleration that a scale would have to explain."""
+    positions = []
+    for held in (HELD_SCALES[0], HELD_SCALES[-1]):
+        found = _solve(R_wc, centres, measured, steps, sigma, config, maps, own, held)
+        if found is None:
+            return False
+        x, _, scale, _ = found
+        positions.append(x[:6 * len(centres)].reshape(-1, 6)[:, :3] / scale[own[0]])
+    gap = float(np.sqrt(np.mean(np.sum((positions[0] - positions[1]) ** 2, axis=1))))
+    return gap <= config.smooth_held_tolerance * sigma
+
+
 def _solve(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, steps: list[ImuStep], sigma: float,
-           config: InertialConfig, maps: np.ndarray, own: list[int]):
+           config: InertialConfig, maps: np.ndarray, own: list[int], held: float | None = None):
     """The stretch's solve (gravity free, then twice on the sphere about the last direction), each
     map of ``own`` (the first first) with its scale and, after the first, its offset:
     ``(x, unknowns, scale per map, its standard error per map)``, or None where gravity is off or
-    nothing measures the scale."""
+    nothing measures the scale. ``held``: the first map's scale held there (metres per world unit)."""
     n = len(centres)
     scale_of = {m: i for i, m in enumerate(own)}
     offset_of = {m: i for i, m in enumerate(own[1:])}
@@ -277,7 +302,10 @@ def _solve(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, steps: l
     s = 1.0
     for _ in range(3):
         at = _Unknowns(n, 3 if g is None else 2, scale_of, offset_of)
-        system = _equations(R_wc, c, measured, steps, g, s * sigma, config.bias_acc_sigma, maps, at)
+        system = _equations(R_wc, c, measured, steps, g, (s if held is None else held) * sigma, config.bias_acc_sigma,
+                            maps, at)
+        if held is not None:
+            system.add([(at.scales, 1.0)], held, 1e-6 * held)
         try:
             x, errors = system.solve([at.scales + i for i in range(len(own))])
         except RuntimeError:  # singular: nothing measures the scale (placed windows that did not move)

@@ -114,9 +114,11 @@ def test_a_later_map_with_one_placed_window_is_left_to_the_imu():
     np.testing.assert_allclose(out.maps[5].apply(wrong[-1]), out.positions[-1], atol=1e-9)
 
 
-def test_a_camera_that_does_not_accelerate_keeps_its_positions():
-    """At constant velocity any scale explains the IMU: the stretch's scale is not measured, so
-    the visual positions stay (the street's slider)."""
+def test_a_camera_that_does_not_accelerate_is_smoothed_at_a_held_scale():
+    """At constant velocity any scale explains the IMU (the street's slider): the stretch's scale is
+    not measured, but its positions are the same at every scale held (a straight constant-speed
+    line), so they are taken: a visual drift of 2 mm a window comes down to under 0.75 times its
+    error (0.65 here)."""
     R = motion.BASE
     v = np.array([0.4, 0.1, 0.0])
     rate = 1000.0
@@ -129,9 +131,25 @@ def test_a_camera_that_does_not_accelerate_keeps_its_positions():
     inertial = _inertial(ImuSamples(np.round(t * 1e6).astype(np.int64), acc, gyro))
     truth = TIMES[:, None] * v
     visual = _visual(truth, 0.002)
-    out = smooth_positions(np.tile(R, (len(TIMES), 1, 1)), visual, np.ones(len(TIMES), bool),
-                           _steps(inertial, TIMES), 0.01)
-    assert out is None
+    rotations, measured, steps = np.tile(R, (len(TIMES), 1, 1)), np.ones(len(TIMES), bool), _steps(inertial, TIMES)
+    out = smooth_positions(rotations, visual, measured, steps, 0.01)
+    assert out is not None and out.maps == {}
+    assert _error(out.positions, truth) < 0.75 * _error(visual, truth)
+    never = InertialConfig(smooth_held_tolerance=0.0)
+    assert smooth_positions(rotations, visual, measured, steps, 0.01, never) is None
+
+
+def test_an_accelerating_camera_whose_scale_is_not_measured_keeps_its_positions():
+    """Where the camera accelerates its positions depend on the scale: a stretch whose scale counts
+    as not measured (here a gate on its standard error at a millionth) is not smoothed at a held
+    one, its positions stay."""
+    poses = np.stack([motion.pose(t) for t in TIMES])
+    visual = _visual(poses[:, :3, 3], 0.003)
+    inertial = _inertial(motion.imu(3.1, bias=BIAS, noise=ImuNoise(), seed=2))
+    measured, steps = np.ones(len(TIMES), bool), _steps(inertial, TIMES)
+    assert smooth_positions(poses[:, :3, :3], visual, measured, steps, 0.01) is not None
+    strict = InertialConfig(smooth_max_scale_error=1e-6)
+    assert smooth_positions(poses[:, :3, :3], visual, measured, steps, 0.01, strict) is None
 
 
 def test_placed_windows_that_did_not_move_leave_the_scale_unmeasured():
