@@ -45,10 +45,11 @@ network sigma)^2``).
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
-from scipy.ndimage import gaussian_filter
 
 from .geometry import depth_to_pointmap
 
@@ -96,17 +97,16 @@ def log_depth_sigma(parallax: np.ndarray, focal_px: float, config: DensifyConfig
     return sigma if views is None else np.where(np.asarray(views) < 3, config.unverified_factor * sigma, sigma)
 
 
-def _splat(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray, weights: np.ndarray
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted sum of ``values`` and sum of ``weights`` per nearest pixel."""
+def _splat(shape: tuple[int, int], uv: np.ndarray, weights: np.ndarray, values: Sequence[np.ndarray]
+           ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Sum of ``weights`` per nearest pixel, and the weighted sum of each array of ``values``."""
     H, W = shape
     u = np.rint(uv[:, 0]).astype(np.int64)
     v = np.rint(uv[:, 1]).astype(np.int64)
     ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
     idx = v[ok] * W + u[ok]
-    total = np.bincount(idx, weights[ok] * values[ok], minlength=H * W).reshape(H, W)
     count = np.bincount(idx, weights[ok], minlength=H * W).reshape(H, W)
-    return total, count
+    return count, [np.bincount(idx, weights[ok] * x[ok], minlength=H * W).reshape(H, W) for x in values]
 
 
 _MAD_ERROR = 1.17  # the standard error of a normal sample's 1.4826 MAD, times sqrt(n), over its sigma
@@ -132,14 +132,20 @@ def _plausible(z: np.ndarray, config: DensifyConfig) -> np.ndarray:
     return ok & (np.abs(logz - np.median(logz[ok])) <= np.log(config.max_ratio))
 
 
-def _kernel_sums(shape: tuple[int, int], uv: np.ndarray, values: np.ndarray, sigma_px: float,
-                 weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Gaussian-kernel sum of the points' ``weights`` (1 each if None) around each pixel (a point's
-    own weight at its pixel) and the same sum of their weighted ``values``."""
-    total, count = _splat(shape, uv, values, np.ones(len(values)) if weights is None else weights)
+def _blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
+    """A Gaussian filter, zero outside the image (OpenCV's: scipy.ndimage's kernel at its default
+    truncation, for a third of the time)."""
+    return cv2.GaussianBlur(image, (0, 0), sigma_px, sigmaY=sigma_px, borderType=cv2.BORDER_CONSTANT)
+
+
+def _kernel_sums(shape: tuple[int, int], uv: np.ndarray, sigma_px: float, weights: np.ndarray | None = None,
+                 values: Sequence[np.ndarray] = ()) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Gaussian-kernel sum of the points' ``weights`` (1 each if None) around each pixel (about a
+    point's own weight at its pixel) and the same sums of their weighted ``values``, one image for
+    each array of them."""
+    count, totals = _splat(shape, uv, np.ones(len(uv)) if weights is None else weights, values)
     norm = 2 * np.pi * sigma_px * sigma_px
-    return (gaussian_filter(count, sigma_px, mode="constant") * norm,
-            gaussian_filter(total, sigma_px, mode="constant") * norm)
+    return _blur(count, sigma_px) * norm, [_blur(t, sigma_px) * norm for t in totals]
 
 
 def _weights(sigma: np.ndarray | None, keep: np.ndarray, config: DensifyConfig) -> np.ndarray | None:
@@ -154,10 +160,9 @@ def landmark_depth(shape: tuple[int, int], uv: np.ndarray, z: np.ndarray, config
     where their kernel weight (as many) passes ``min_weight``; nothing elsewhere."""
     keep = _plausible(z, config)
     log_z = np.log(z[keep])
-    count, r = _kernel_sums(shape, uv[keep], log_z, config.sigma_px)
-    w = count
-    if sigma is not None:
-        w, r = _kernel_sums(shape, uv[keep], log_z, config.sigma_px, _weights(sigma, keep, config))
+    weights = _weights(sigma, keep, config)
+    w, (r,) = _kernel_sums(shape, uv[keep], config.sigma_px, weights, [log_z])
+    count = w if weights is None else _kernel_sums(shape, uv[keep], config.sigma_px)[0]
     ok = (count >= config.min_weight) & (w > 0)
     depth = np.where(ok, np.exp(r / np.where(ok, w, 1.0)), np.nan)
     return CorrectedDepth(depth, np.where(ok, 1.0 + w, 0.0), float("nan"), int(keep.sum()))
@@ -189,8 +194,7 @@ def correct_depth(net_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, config: 
     # constant, measured a little better by chance at the textured pixels, does not fill the rest)
     bound = sn * (1.0 + config.network_sigma_z * _MAD_ERROR / np.sqrt(keep.sum()))
     weights = _weights(sigma, keep, config)
-    w, w_log_z = _kernel_sums((H, W), uv[keep], log_z, config.sigma_px, weights)
-    _, w_residual = _kernel_sums((H, W), uv[keep], residual, config.sigma_px, weights)
+    w, (w_log_z, w_residual) = _kernel_sums((H, W), uv[keep], config.sigma_px, weights, [log_z, residual])
     share = _residual_share(w, w_log_z, w_residual, uv[keep], log_z, residual,
                             np.ones(keep.sum()) if weights is None else weights, config)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -205,7 +209,7 @@ def correct_depth(net_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, config: 
         fused = (w / sl**2 * landmarks + prec_net * np.nan_to_num(network)) / precision
     constant_sigma = max(_robust_sigma(log_z), sl)  # a constant depth's error on this keyframe
     ok = precision >= 1.0 / constant_sigma**2
-    near = _kernel_sums((H, W), uv[keep], log_z, config.sigma_px)[0] >= config.min_weight
+    near = (w if weights is None else _kernel_sums((H, W), uv[keep], config.sigma_px)[0]) >= config.min_weight
     ok &= near | (bound <= config.network_alone_ratio * constant_sigma)
     depth = np.where(ok, np.exp(np.where(ok, fused, 0.0)), np.nan)
     conf = np.where(ok, 1.0 + sl**2 * precision, 0.0)
@@ -217,8 +221,7 @@ def _own_weight(sigma_px: float) -> float:
     """A point's own weight at its pixel in :func:`_kernel_sums` (the discrete kernel's peak, normalised)."""
     delta = np.zeros((1, 1))
     delta[0, 0] = 1.0
-    return float(gaussian_filter(np.pad(delta, int(4 * sigma_px) + 1), sigma_px, mode="constant").max()
-                 * 2 * np.pi * sigma_px * sigma_px)
+    return float(_blur(np.pad(delta, int(4 * sigma_px) + 1), sigma_px).max() * 2 * np.pi * sigma_px * sigma_px)
 
 
 def _residual_share(w: np.ndarray, w_log_z: np.ndarray, w_residual: np.ndarray, uv: np.ndarray,

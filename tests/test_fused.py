@@ -664,8 +664,7 @@ def test_the_network_alone_where_no_landmark_is_near_must_be_well_under_a_consta
     spread by its residuals leaves those pixels empty (and fills them with the ratio at 1); one at
     a twentieth fills them."""
     truth, _, uv, z, _ = depth_scene(n_landmarks=200)
-    alone = densify._kernel_sums(truth.shape, uv, np.log(z), densify.DensifyConfig().sigma_px)[0] \
-        < densify.DensifyConfig().min_weight
+    alone = densify._kernel_sums(truth.shape, uv, densify.DensifyConfig().sigma_px)[0] < densify.DensifyConfig().min_weight
     assert alone.sum() > 50
     spread = float(np.std(np.log(z)))
     noise = np.random.default_rng(1).normal(size=truth.shape)
