@@ -111,6 +111,7 @@ class _Densified:
     net_depth: np.ndarray | None = None  # the network's depth, kept to correct again after refinement
     relative: tuple[tuple[int, Any], ...] = ()  # (previous keyframe, Event3R's relative pose)
     network_sigma: float = float("nan")  # the network's log-depth error learned against the landmarks
+    residual_share: float = float("nan")  # the share of its shape, corrected by them, taken between them
 
 
 def _chained(corrected: densify.CorrectedDepth, net_pts: np.ndarray, previous: np.ndarray | None
@@ -151,7 +152,8 @@ class FusedReconstruction:
         self._superseded: set[int] = set()  # revisits whose view a later revisit saw again (to cull)
         self._net_depth: dict[int, np.ndarray] = {}  # the network's depth of the latest and the stale keyframes
         self._stale: set[int] = set()  # map keyframes whose landmarks moved since their pointmap was made
-        self._depth_sigma: dict[int, float] = {}  # keyframe -> the network's log-depth error there
+        self._depth_fit: dict[int, tuple[float, float]] = {}  # keyframe -> the network's log-depth error
+        # there, and the share of its shape taken between the landmarks (densify.CorrectedDepth)
         self._densifier: ThreadPoolExecutor | None = None  # makes the keyframes' pointmaps beside the loop
         self._pending: tuple[int, Future] | None = None  # the keyframe being densified
         self._unanchored: list[tuple[int, float, np.ndarray | None]] = []  # windows before the first keyframes:
@@ -400,7 +402,7 @@ class FusedReconstruction:
             for old in sorted(self._encodings)[: -self.config.covisibility - 1]:
                 del self._encodings[old]
         if np.isfinite(d.network_sigma):
-            self._depth_sigma[k] = d.network_sigma
+            self._depth_fit[k] = (d.network_sigma, d.residual_share)
         if d.net_depth is not None:  # kept while the bundle adjustment may still refine the landmarks
             self._net_depth[k] = d.net_depth
             self._prune_net_depth()
@@ -504,7 +506,8 @@ class FusedReconstruction:
                     relative.append((p, self.net.relative(*pairs[p], pts_p, pts)))
                 except ValueError:
                     continue
-        return _Densified(pts, conf, enc, net_depth, tuple(relative), corrected.network_sigma)
+        return _Densified(pts, conf, enc, net_depth, tuple(relative), corrected.network_sigma,
+                          corrected.residual_share)
 
     def _restore_settled(self, refined: Iterable[int], everything: bool = False) -> set[int]:
         """The map's ``refined`` keyframes marked stale; then the stale keyframes that the
@@ -546,7 +549,7 @@ class FusedReconstruction:
             corrected = densify.correct_depth(self._net_depth[k], uv, z, self.config.densify, sigma)
             if not np.isfinite(corrected.scale):
                 return
-            self._depth_sigma[k] = corrected.network_sigma
+            self._depth_fit[k] = (corrected.network_sigma, corrected.residual_share)
         self.fmap.replace_keyframe(k, *densify.to_pointmap(corrected, self.K), self.graph.pose(k))
 
     # --- factors and weights --------------------------------------------------------------
@@ -612,10 +615,11 @@ class FusedReconstruction:
         return {"mode": self.config.mode, "sources": sources, "odometry": odo.summary(),
                 "smoothed_windows": 0 if self._steps is None else self._steps.smoothed,
                 "tracker": dict(self.geo.tracker.stats), "noise_scale": self.weights.summary(),
-                "network_depth_sigma": self._network_depth_sigma()}
+                "network_depth_sigma": self._network_depth(0), "network_depth_share": self._network_depth(1)}
 
-    def _network_depth_sigma(self) -> float | None:
-        """The network's log-depth error against the landmarks, median over the keyframes (None
-        without the network, or before a keyframe measured it)."""
-        values = list(self._depth_sigma.values())
+    def _network_depth(self, i: int) -> float | None:
+        """The network's log-depth error against the landmarks (``i`` 0), or the share of its shape
+        taken between them (1), median over the keyframes (None without the network, or before a
+        keyframe measured it)."""
+        values = [fit[i] for fit in self._depth_fit.values()]
         return round(float(np.median(values)), 4) if values else None

@@ -346,7 +346,8 @@ def test_an_oracle_network_is_trusted_more_than_a_wrong_one():
     """With the network on (mode "both"), each new keyframe gets Event3R factors to the previous
     ``covisibility`` keyframes. An oracle's factors agree with the geometry: their learned noise
     scale is small, far smaller than a wrong network's (whose residuals are many times its stated
-    sigmas), its depth's learned error is the floor where the wrong one's is not, the trajectory
+    sigmas), its depth's learned error is the floor where the wrong one's is not and its shape is
+    taken between the landmarks (``network_depth_share``), the trajectory
     from the first keyframe on stays under 1% of the path length, the stored keyframe depth on the
     room's walls."""
     scene, _ = fs.room_event_scene()
@@ -366,6 +367,7 @@ def test_an_oracle_network_is_trusted_more_than_a_wrong_one():
     floor = densify.DensifyConfig().min_network_sigma
     assert oracle.summary()["network_depth_sigma"] == pytest.approx(floor)
     assert wrong.summary()["network_depth_sigma"] > 3 * floor
+    assert oracle.summary()["network_depth_share"] >= 0.75  # its shape carries the depth between landmarks
     # the keyframe depth (Event3R's, brought to the landmarks' scale) is the room's, up to the
     # trajectory's one global scale, and dense
     assert_keyframe_depth(oracle.keyframe_states(), scene, m["scale"], coverage=0.9, error=0.03)
