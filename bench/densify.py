@@ -12,12 +12,11 @@ CPU time; the outputs of the two filters are compared (they must agree).
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from unittest import mock
 
 import cv2
 import numpy as np
+from _timing import median_cpu_s
 from scipy.ndimage import gaussian_filter
 
 from event3r_stream.mapping import densify
@@ -41,16 +40,6 @@ def scipy_blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
     return gaussian_filter(image, sigma_px, mode="constant")
 
 
-def cost(fn, repeats: int) -> float:
-    """Median process-CPU seconds of ``repeats`` calls."""
-    times = []
-    for _ in range(repeats):
-        c0 = time.process_time()
-        fn()
-        times.append(time.process_time() - c0)
-    return statistics.median(times)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--landmarks", type=int, default=300)
@@ -63,10 +52,10 @@ def main() -> None:
     print(f"keyframe depth on a {W}x{H} grid, {args.landmarks} landmarks, one thread (median of {args.repeats}):")
     for name, call in calls.items():
         ours = call()
-        ours_s = cost(call, args.repeats)
+        ours_s = median_cpu_s(call, args.repeats)
         with mock.patch.object(densify, "_blur", scipy_blur):
             ref = call()
-            ref_s = cost(call, args.repeats)
+            ref_s = median_cpu_s(call, args.repeats)
         same = np.allclose(ours.depth, ref.depth, rtol=1e-9, equal_nan=True)
         print(f"  {name}: {ours_s * 1e3:.2f} ms with OpenCV's filter, {ref_s * 1e3:.2f} ms with scipy's "
               f"({ours_s / ref_s:.2f}x), the same depth: {same}")

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import time
 from pathlib import Path
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
@@ -25,6 +23,7 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from _timing import median_cpu_s  # noqa: E402
 from event3r_stream import poses  # noqa: E402
 from event3r_stream.eventframe import KINDS, EventFrames, angular_velocity  # noqa: E402
 from event3r_stream.io import open_recording  # noqa: E402
@@ -33,16 +32,6 @@ from event3r_stream.windowing import Windower  # noqa: E402
 
 SEQUENCES = ("val_corridor_fast", "val_hall_shake", "val_office_handheld")
 BUDGET_MS = 3.0
-
-
-def per_window(fn, repeats: int) -> float:
-    """Median process-CPU seconds of ``repeats`` calls."""
-    times = []
-    for _ in range(repeats):
-        c0 = time.process_time()
-        fn()
-        times.append(time.process_time() - c0)
-    return statistics.median(times)
 
 
 def main() -> None:
@@ -74,9 +63,9 @@ def main() -> None:
             fr(w0.events, w0.t0_us, w0.dt_us, omegas[0])
         cost = {name: [] for name in ("voxelizer", *KINDS)}
         for w, om in zip(wins, omegas):
-            cost["voxelizer"].append(per_window(lambda: vox(w.events, w.t0_us, w.dt_us), args.repeats))
+            cost["voxelizer"].append(median_cpu_s(lambda: vox(w.events, w.t0_us, w.dt_us), args.repeats))
             for kind, fr in frames.items():
-                cost[kind].append(per_window(lambda: fr(w.events, w.t0_us, w.dt_us, om), args.repeats))
+                cost[kind].append(median_cpu_s(lambda: fr(w.events, w.t0_us, w.dt_us, om), args.repeats))
         n_ev = np.array([len(w.events) for w in wins])
         print(f"{seq}: {cam.width}x{cam.height}{' (distorted)' if cam.is_distorted else ''}, {len(wins)} windows "
               f"of 50 ms, events per window median {np.median(n_ev) / 1e3:.0f} k, p95 "
