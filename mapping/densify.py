@@ -148,6 +148,13 @@ def _kernel_sums(shape: tuple[int, int], uv: np.ndarray, sigma_px: float, weight
     return _blur(count, sigma_px) * norm, [_blur(t, sigma_px) * norm for t in totals]
 
 
+def _count(shape: tuple[int, int], uv: np.ndarray, sigma_px: float, w: np.ndarray, weights: np.ndarray | None
+           ) -> np.ndarray:
+    """How many landmarks are about each pixel (the kernel sum of ones): their kernel sum ``w``
+    itself where they are not ``weights``-ed."""
+    return w if weights is None else _kernel_sums(shape, uv, sigma_px)[0]
+
+
 def _weights(sigma: np.ndarray | None, keep: np.ndarray, config: DensifyConfig) -> np.ndarray | None:
     """The kept landmarks' weights: how many landmarks of error ``landmark_sigma`` each is worth."""
     return None if sigma is None else (config.landmark_sigma / np.asarray(sigma, np.float64)[keep]) ** 2
@@ -162,8 +169,7 @@ def landmark_depth(shape: tuple[int, int], uv: np.ndarray, z: np.ndarray, config
     log_z = np.log(z[keep])
     weights = _weights(sigma, keep, config)
     w, (r,) = _kernel_sums(shape, uv[keep], config.sigma_px, weights, [log_z])
-    count = w if weights is None else _kernel_sums(shape, uv[keep], config.sigma_px)[0]
-    ok = (count >= config.min_weight) & (w > 0)
+    ok = (_count(shape, uv[keep], config.sigma_px, w, weights) >= config.min_weight) & (w > 0)
     depth = np.where(ok, np.exp(r / np.where(ok, w, 1.0)), np.nan)
     return CorrectedDepth(depth, np.where(ok, 1.0 + w, 0.0), float("nan"), int(keep.sum()))
 
@@ -209,7 +215,7 @@ def correct_depth(net_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, config: 
         fused = (w / sl**2 * landmarks + prec_net * np.nan_to_num(network)) / precision
     constant_sigma = max(_robust_sigma(log_z), sl)  # a constant depth's error on this keyframe
     ok = precision >= 1.0 / constant_sigma**2
-    near = (w if weights is None else _kernel_sums((H, W), uv[keep], config.sigma_px)[0]) >= config.min_weight
+    near = _count((H, W), uv[keep], config.sigma_px, w, weights) >= config.min_weight
     ok &= near | (bound <= config.network_alone_ratio * constant_sigma)
     depth = np.where(ok, np.exp(np.where(ok, fused, 0.0)), np.nan)
     conf = np.where(ok, 1.0 + sl**2 * precision, 0.0)

@@ -260,7 +260,7 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
             break
         own = [m for m in own if m not in weak]
     origin = centres[used].mean(axis=0)
-    positions = x[:6 * n].reshape(n, 6)[:, :3] / scale[first] + origin
+    positions = _positions(x, n, scale[first]) + origin
     moved = {}
     for m in own[1:]:
         k = scale[m] / scale[first]
@@ -270,6 +270,12 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
         placed = measured & (maps == m)
         moved[m] = Sim3(np.eye(3), (positions[placed] - centres[placed]).mean(axis=0), 1.0)
     return Smoothed(positions, moved)
+
+
+def _positions(x: np.ndarray, n: int, scale: float) -> np.ndarray:
+    """The ``n`` windows' positions of a solve ``x``, in its first map's unit (about the placed
+    windows' mean)."""
+    return x[:6 * n].reshape(n, 6)[:, :3] / scale
 
 
 def _scale_free(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, steps: list[ImuStep], sigma: float,
@@ -283,7 +289,7 @@ def _scale_free(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, ste
         if found is None:
             return False
         x, _, scale, _ = found
-        positions.append(x[:6 * len(centres)].reshape(-1, 6)[:, :3] / scale[own[0]])
+        positions.append(_positions(x, len(centres), scale[own[0]]))
     gap = float(np.sqrt(np.mean(np.sum((positions[0] - positions[1]) ** 2, axis=1))))
     return gap <= config.smooth_held_tolerance * sigma
 
