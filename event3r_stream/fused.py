@@ -424,6 +424,10 @@ class FusedReconstruction:
         :attr:`WindowPose.revised` holds them."""
         self._settle()
         moved = tuple(k for k in self.geo.odometry.refine() if k in self.keyframes)
+        aligned = self.geo.odometry.final_inertial()
+        if aligned is not None:
+            self._align(aligned)
+            moved = tuple(sorted(self.keyframes))
         self._refresh_odometry_factors(moved)
         self._restore_settled(self.fmap.keyframes if self.fmap is not None else (), everything=True)
         self._place(set(self.graph.update()) | set(moved))
@@ -439,11 +443,13 @@ class FusedReconstruction:
         after a loss that the smoothing took onto the first one's world (its own scale and offset)
         is moved there with its keyframes and their pointmaps (``keyframes.h5``, the map)."""
         odo = self.geo.odometry
-        if self._steps is None or odo.vi is not None or not len(rows):
+        at_end = odo.vi is not None and odo.vi["at_end"]
+        if self._steps is None or (odo.vi is not None and not at_end) or not len(rows):
             return rows
         out = np.array(rows, dtype=np.float64)
         sigma = odo.inertial.config.smooth_position_sigma * odo.unit_depth
-        out[:, 1:4] = self._steps.smooth(out[:, 0], matrices(out)[:, :3, :3], out[:, 1:4], sigma)
+        out[:, 1:4] = self._steps.smooth(out[:, 0], matrices(out)[:, :3, :3], out[:, 1:4], sigma,
+                                         odo.map_start if at_end else None)
         if self.fmap is not None:  # (the pose graph is done with by then: only the map's poses move)
             for start, G in self._steps.moved.items():
                 self.fmap.set_poses({k: G @ self.fmap.pose(k) for k in self.fmap.keyframes if odo.map_of(k) == start})

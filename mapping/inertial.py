@@ -46,7 +46,7 @@ class InertialConfig:
     visual_pixel_sigma: float = 12.0  # a track observation's pixel sigma in the adjustments with the IMU: a
     # track's errors are correlated along it (drift), so hundreds counted as independent 1 px ones outweigh the IMU
     init_frames: int = 5  # poses of one map (keyframes, and tracked windows if init_frame_gap_s allows) before it is tried
-    init_min_span_s: float = 0.8  # ... spanning at least this long
+    init_min_span_s: float = 0.45  # ... spanning at least this long
     init_frame_gap_s: float = 0.25  # ... at least this far apart (tracked windows' PnP poses are noisier than keyframes)
     init_max_frames: int = 40  # the initialisation looks at the last this many
     init_solve_gap_s: float = 0.2  # the scale and gravity are solved on frames at least this far apart (0: all)
@@ -66,6 +66,8 @@ class InertialConfig:
     search_iterations: int = 5  # ... Levenberg-Marquardt iterations at each scale (from a consistent map: few are needed)
     search_backoff_s: float = 0.1  # ... after a map's n-th search that could not tell, none for n times this (s)
     init_agreement: float = 0.05  # accepted once two tries in a row agree on the scale within this share
+    final_start: bool = True  # at the stream's end, a world never made metric: one last try, no agreement asked
+    final_scale_error: float = 0.25  # ... its scale search's standard error (in log) under this
     max_acc_bias: float = 1.5  # an accelerometer bias found larger (m/s^2): too little excitation yet
     max_gap_s: float = 0.05  # a longer stretch without samples breaks preintegration
     rest_gyro: float = 0.03  # at rest (a held window keeps its pose): mean gyro rate under this (rad/s)

@@ -54,7 +54,10 @@ whether the window became a keyframe. No trained weight is involved.
   bias (the linear solve; where it cannot tell the scale, the scale at which the whole map's
   bundle adjustment with the IMU costs least: :meth:`_search_scale`), taken once two tries in a
   row agree, and the whole
-  odometry world is mapped once by that similarity (the step's ``aligned``);
+  odometry world is mapped once by that similarity (the step's ``aligned``). Where it never
+  came, the stream's end tries once more on the last map with a looser gate and no later try to
+  agree with (:meth:`final_inertial`): the world is made metric, and the windows' positions are
+  smoothed with the IMU in that unit (``mapping.smoothing``);
   from then on the local bundle adjustment holds IMU factors between consecutive keyframes (the
   scale needs no anchor, and a reset map stays tied to the old one through them), tracking is
   predicted by the IMU, and held windows are carried by it. Before that the gyroscope turns held
@@ -445,11 +448,20 @@ class Odometry:
         state = self._imu_state(t_s)
         return None if state is None else state[0]
 
-    def _initialise_inertial(self) -> Sim3 | None:
+    def final_inertial(self) -> Sim3 | None:
+        """At the stream's end, where the world never became metric: one last visual-inertial
+        initialisation on the current map, with no later try to confirm it, the scale taken where
+        its standard error is under ``final_scale_error`` (a scale that the whole stream measured
+        loosely is nearer the truth than the visual unit). Returns the similarity applied to the
+        world, as :meth:`step`'s ``aligned`` (None: none)."""
+        return self._initialise_inertial(final=True)
+
+    def _initialise_inertial(self, final: bool = False) -> Sim3 | None:
         """Try the visual-inertial initialisation on the current map's last keyframes; on success
         map the whole world by its similarity, refine the keyframes with the IMU in the bundle
-        adjustment, and return the similarity."""
-        if self.inertial is None or self.vi is not None:
+        adjustment, and return the similarity. ``final``: :meth:`final_inertial` (the world
+        mapped, the keyframes given no IMU states)."""
+        if self.inertial is None or self.vi is not None or (final and not self.inertial.config.final_start):
             return None
         ic = self.inertial.config
         ids = self._map_keyframes()
@@ -459,40 +471,44 @@ class Odometry:
         if len(ids) < 2 or len(frames) < ic.init_frames or frames[-1][0] - frames[0][0] < ic.init_min_span_s:
             return None
         init = initialise(self.inertial, list(range(len(frames))), [t for t, _, _ in frames], [T for _, T, _ in frames])
-        init = None if init is None else self._searched(init, frames)
+        init = None if init is None else self._searched(init, frames, final)
         previous, self._vi_try = self._vi_try, (self.map_start, None if init is None else init.scale)
-        if init is None or previous[0] != self.map_start or previous[1] is None \
-                or abs(init.scale / previous[1] - 1.0) > ic.init_agreement:
+        if init is None:
+            return None
+        if not final and (previous[0] != self.map_start or previous[1] is None
+                          or abs(init.scale / previous[1] - 1.0) > ic.init_agreement):
             return None  # the scale is trusted once a try with one more keyframe confirms it
         G = Sim3(init.R, np.zeros(3), init.scale)
         self._map_world(G)
+        self.vi = {"t_s": frames[-1][0], "frames": len(frames), "scale": init.scale,
+                   "gravity_error": init.gravity_error, "initial_bias": init.bias.tolist(),
+                   "scale_sigma": init.scale_sigma, "scale_method": init.method, "at_end": final}
+        if final:  # no IMU states: the windows' positions are smoothed with it, in this unit (mapping.smoothing)
+            return G
         for i, (_, _, k) in enumerate(frames):
             if k is not None:
                 self.keyframes[k].velocity = init.velocities[i]
                 self.keyframes[k].bias = init.bias.copy()
-        self.vi = {"t_s": frames[-1][0], "frames": len(frames), "scale": init.scale,
-                   "gravity_error": init.gravity_error, "initial_bias": init.bias.tolist(),
-                   "scale_sigma": init.scale_sigma, "scale_method": init.method}
         ids = [k for k in ids if self.keyframes[k].velocity is not None]
         self._local_bundle(ids[-1], chain=ids, first_bias_prior=True)
         return G
 
-    def _searched(self, init: Initialisation, frames: list[tuple[float, np.ndarray, int | None]]
-                  ) -> Initialisation | None:
+    def _searched(self, init: Initialisation, frames: list[tuple[float, np.ndarray, int | None]],
+                  final: bool = False) -> Initialisation | None:
         """A try's result: the linear solve ``init`` where its standard error is under
         ``max_scale_error`` (small errors dilute it little); else the scale search's
-        (:meth:`_search_scale`) where its own is under ``search_scale_error``; else None. A search
-        costs a few whole-map adjustments, so after each one that could not tell, the next waits
-        longer (``search_backoff_s``): a motion that never gives the scale does not cost its price
-        at every keyframe."""
+        (:meth:`_search_scale`) where its own is under ``search_scale_error`` (``final_scale_error``
+        with ``final``); else None. A search costs a few whole-map adjustments, so after each one
+        that could not tell, the next waits longer (``search_backoff_s``; the last one waits for
+        nothing): a motion that never gives the scale does not cost its price at every keyframe."""
         ic = self.inertial.config
         if init.scale_sigma <= ic.max_scale_error:
             return init
         t = frames[-1][0]
         _, after, failed = self._search_wait if self._search_wait[0] == self.map_start else (self.map_start, t, 0)
-        if init.scale_sigma <= ic.search_from_error and t >= after:
+        if init.scale_sigma <= ic.search_from_error and (final or t >= after):
             found = self._search_scale(init, frames)
-            if found is not None and found.scale_sigma <= ic.search_scale_error:
+            if found is not None and found.scale_sigma <= (ic.final_scale_error if final else ic.search_scale_error):
                 return found
             failed += 1  # the n-th search of this map that could not tell: the next waits n times search_backoff_s
             after = t + failed * ic.search_backoff_s

@@ -42,6 +42,12 @@ solved again with the scale held, at a decade of values about a metre per world 
 of them, a straight constant-speed line whatever the scale, and they are taken (at the middle
 value) where they agree within ``smooth_held_tolerance`` of the position sigma; else, or where
 the free gravity is off by over ``max_gravity_error``, the stretch keeps its positions.
+
+Where the visual-inertial start came only at the stream's end (``Odometry.final_inertial``),
+the world is metric in the unit of the map it measured: that map takes the first map's place in
+each stretch that holds it (the others, earlier ones too, are taken onto it), so that the
+positions stay metric. Its scale is solved as any other: the start's, from the tracks and the
+IMU together, sets the unit, the smoothing's the IMU's share of the shape.
 """
 
 from __future__ import annotations
@@ -109,13 +115,15 @@ class WindowSteps:
         self.measured.append(measured)
         self.maps.append(map_id)
 
-    def smooth(self, t_s: np.ndarray, R_wc: np.ndarray, centres: np.ndarray, sigma: float) -> np.ndarray:
+    def smooth(self, t_s: np.ndarray, R_wc: np.ndarray, centres: np.ndarray, sigma: float,
+               metric: int | None = None) -> np.ndarray:
         """The positions of the windows at ``t_s`` (with rotations ``R_wc`` (N, 3, 3) and
         positions ``centres`` (N, 3), in the world's unit) smoothed with the IMU, each stretch
         by :func:`smooth_positions` (``sigma``: a measured position's error, world units), in
         time order: a later map that a stretch takes onto an earlier one's world stays there in
         the stretches after (:attr:`moved`: each such map's similarity). Windows not added here
-        keep theirs; :attr:`smoothed` counts those it set."""
+        keep theirs; :attr:`smoothed` counts those it set. ``metric``: the map whose scale is
+        metric (:func:`smooth_positions`)."""
         out = np.array(centres, dtype=np.float64)
         self.smoothed, self.moved = 0, {}
         row = {t: i for i, t in enumerate(np.asarray(t_s, dtype=np.float64).tolist())}
@@ -133,7 +141,7 @@ class WindowSteps:
                 continue
             steps = [self.steps[i] for i in piece[1:]]
             found = smooth_positions(R_wc[r], out[r], np.array([self.measured[i] for i in piece]), steps, sigma, cfg,
-                                     maps)
+                                     maps, metric)
             if found is not None:
                 out[r] = found.positions
                 self.smoothed += len(r)
@@ -226,7 +234,7 @@ class _Unknowns:
 
 def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray, steps: list[ImuStep],
                      sigma: float, config: InertialConfig = InertialConfig(),
-                     maps: np.ndarray | None = None) -> Smoothed | None:
+                     maps: np.ndarray | None = None, metric: int | None = None) -> Smoothed | None:
     """One stretch's window positions (see the module docstring): ``R_wc`` (N, 3, 3) and
     ``centres`` (N, 3) of its windows, ``measured`` (N,) those the visual odometry placed,
     ``steps[i]`` the IMU from window ``i`` to ``i + 1``; ``sigma``: a measured position's error
@@ -234,15 +242,19 @@ def smooth_positions(R_wc: np.ndarray, centres: np.ndarray, measured: np.ndarray
     after the first has a scale and an offset of its own, where it placed two windows or more and
     that scale comes out measured; a map that does not measure its scale measures nothing the IMU
     can use: its windows are carried by the IMU alone, and its similarity is a translation, the
-    mean of its placed windows' shifts. None where the stretch does not measure its (first map's)
-    scale or gravity."""
+    mean of its placed windows' shifts. ``metric``: the map in whose unit the world is metric
+    (the stream end's visual-inertial start measured it there): where it placed two windows or
+    more it takes the first map's place, so that the positions come out in its unit and the other
+    maps are taken onto it. None where the stretch does not measure its (first map's) scale or
+    gravity."""
     n = len(centres)
     if measured.sum() < config.smooth_min_windows:
         return None
     maps = np.zeros(n, np.int64) if maps is None else np.asarray(maps)
     present = list(dict.fromkeys(maps[measured].tolist()))  # in time order
-    first = present[0]
-    own = [m for m in present if m == first or int(np.sum(measured & (maps == m))) >= 2]
+    placed = {m: int(np.sum(measured & (maps == m))) for m in present}
+    first = metric if placed.get(metric, 0) >= 2 else present[0]
+    own = [first] + [m for m in present if m != first and placed[m] >= 2]
     held = None
     while True:
         used = measured & np.isin(maps, own)

@@ -216,8 +216,8 @@ def test_the_initialisation_waits_for_a_second_try_to_confirm_its_scale(monkeypa
         tries.append((times[-1], None))
         return initialise(inertial, ids, times, T_wc)
 
-    def recorded_search(self, init, frames):
-        out = searched(self, init, frames)
+    def recorded_search(self, init, frames, final=False):
+        out = searched(self, init, frames, final)
         tries[-1] = (tries[-1][0], None if out is None else out.scale)
         return out
 
@@ -233,6 +233,28 @@ def test_the_initialisation_waits_for_a_second_try_to_confirm_its_scale(monkeypa
     tries.clear()
     never, *_ = _odometry_run(samples, config=InertialConfig(init_agreement=0.0))
     assert never.vi is None and sum(s is not None for _, s in tries) >= 2
+
+
+def test_a_start_that_never_came_is_tried_once_more_at_the_streams_end():
+    """With no two tries agreeing, the world stays in the visual unit while the stream runs; at
+    its end :meth:`Odometry.final_inertial` takes one last try, with no agreement asked, and maps
+    the whole world: its keyframes are then metric and gravity-aligned. Its gate holds: a scale
+    search whose standard error must be under a millionth takes nothing."""
+    samples = motion.imu(7.2, bias=BIAS, noise=ImuNoise())
+    odo, times, _, truth = _odometry_run(samples, config=InertialConfig(init_agreement=0.0))
+    assert odo.vi is None
+    G = odo.final_inertial()
+    assert G is not None and odo.vi["at_end"] and odo.final_inertial() is None  # once
+    kfs = sorted(odo.keyframes)
+    est = np.stack([odo.keyframes[k].T_wc for k in kfs])
+    ref = truth[[int(np.argmin(np.abs(times - odo.keyframes[k].t_s))) for k in kfs]]
+    m = fs.ate(ref, est)
+    assert m["scale"] == pytest.approx(1.0, abs=0.05)
+    up = np.array([(a[:3, :3] @ b[:3, :3].T)[2] for a, b in zip(est, ref)])
+    assert np.degrees(np.arccos(np.clip(up[:, 2], -1, 1))).max() < 2.0
+    strict = InertialConfig(init_agreement=0.0, max_scale_error=0.0, final_scale_error=1e-6)
+    none, *_ = _odometry_run(samples, config=strict)
+    assert none.final_inertial() is None and none.vi is None
 
 
 def test_noise_ten_times_the_configured_one_does_not_break_tracking():

@@ -92,6 +92,27 @@ def test_a_map_started_after_a_loss_keeps_its_own_scale_and_is_taken_onto_the_fi
     assert np.max(np.linalg.norm(moved - two.positions[later], axis=1)) < 0.01
 
 
+def test_a_map_whose_metric_scale_is_known_holds_the_world_unit():
+    """The stream's end measured the metric scale on the second map (the world is in metres in its
+    unit): that map takes the first one's place, its windows stay metric, and the first map, 2.5
+    units to the metre, is taken onto it by the similarity of the truth (scale 2.5)."""
+    poses = np.stack([motion.pose(t) for t in TIMES])
+    truth = poses[:, :3, 3]
+    later = TIMES >= 1.5
+    visual = _visual(truth, 0.0005)
+    visual[later] = truth[later] + np.array([0.05, -0.02, 0.0])  # the second map: metric, started 5 cm off
+    maps = np.where(later, 8, 0)
+    inertial = _inertial(motion.imu(3.1, bias=BIAS, noise=ImuNoise(), seed=2))
+    R, measured, steps = poses[:, :3, :3], np.ones(len(TIMES), bool), _steps(inertial, TIMES)
+    out = smooth_positions(R, visual, measured, steps, 0.01 / SCALE, maps=maps, metric=8)
+    assert out is not None and set(out.maps) == {0}
+    assert out.maps[0].s == pytest.approx(SCALE, rel=0.05)
+    shift = out.positions[later] - truth[later]  # metric: the truth's shape, moved by the map's start
+    assert np.max(np.linalg.norm(shift - shift.mean(axis=0), axis=1)) < 0.01
+    moved = out.maps[0].apply(visual[~later])  # the first map in the second's world, as its windows now are
+    assert np.max(np.linalg.norm(moved - out.positions[~later], axis=1)) < 0.02
+
+
 def test_a_later_map_with_one_placed_window_is_left_to_the_imu():
     """A second map that placed one window before the stream ended cannot measure its scale: its
     window counts as not placed (the IMU carries it from the first map's last), the solve goes
@@ -196,21 +217,27 @@ def test_window_steps_solve_each_stretch_between_imu_gaps_alone():
 
 
 @pytest.mark.slow
-def test_a_run_that_never_starts_metric_follows_the_truth_closer_smoothed(tmp_path):
-    """1.5 s of the dim room, whose visual-inertial start is never taken: the default run writes
-    the IMU-smoothed positions, closer to the truth than the same run with the smoothing off."""
+def test_a_run_that_never_starts_metric_online_ends_metric_and_smoothed(tmp_path):
+    """1.5 s of the dim room, whose visual-inertial start is never taken while the stream runs: the
+    default run takes it at the stream's end, writes metric files (the alignment's scale within
+    twice the start's stated standard error of 1, where the visual unit is 5 m) and the
+    IMU-smoothed positions, closer to the truth than the same run with neither."""
     path = tmp_path / "lowlight.h5"
     simulate_file(lookup("val_lowlight_room", duration=1.5), path, progress=False)
     off = tmp_path / "off.toml"
-    off.write_text('extends = "default"\n[frontend.inertial]\nsmooth_windows = false\n')
-    ate = {}
+    off.write_text('extends = "default"\n[frontend.inertial]\nsmooth_windows = false\nfinal_start = false\n')
+    result = {}
     for name, extra in (("on", []), ("off", ["--config", str(off)])):
         out = tmp_path / name
         assert main(["run", str(path), "--out", str(out), "--no-zenoh", *extra]) == 0
         frontend = json.loads((out / "summary.json").read_text())["frontend"]
-        assert frontend["odometry"]["inertial"]["initialised"] is False
+        inertial = frontend["odometry"]["inertial"]
+        assert inertial["initialised"] is (name == "on") and inertial.get("at_end", False) is (name == "on")
+        if name == "on":
+            sigma = inertial["scale_sigma"]  # the start's stated standard error (in log)
         assert (frontend["smoothed_windows"] > 0) == (name == "on")
         assert ("imu" in frontend["sources"]) == (name == "on")
         with open_recording(path) as rec:
-            ate[name] = evaluate_run(out, rec)["trajectory"]["ate_rmse"]
-    assert ate["on"] < 0.85 * ate["off"], ate
+            result[name] = evaluate_run(out, rec)["trajectory"]
+    assert result["on"]["ate_rmse"] < 0.85 * result["off"]["ate_rmse"], result
+    assert abs(np.log(result["on"]["scale"])) < 2 * sigma < 0.5 and not 0.5 < result["off"]["scale"] < 2.0, result
