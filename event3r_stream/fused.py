@@ -449,7 +449,7 @@ class FusedReconstruction:
         out = np.array(rows, dtype=np.float64)
         sigma = odo.inertial.config.smooth_position_sigma * odo.unit_depth
         out[:, 1:4] = self._steps.smooth(out[:, 0], matrices(out)[:, :3, :3], out[:, 1:4], sigma,
-                                         odo.map_start if at_end else None)
+                                         odo.vi["map"] if at_end else None)
         if self.fmap is not None:  # (the pose graph is done with by then: only the map's poses move)
             for start, G in self._steps.moved.items():
                 self.fmap.set_poses({k: G @ self.fmap.pose(k) for k in self.fmap.keyframes if odo.map_of(k) == start})

@@ -450,7 +450,8 @@ class Odometry:
 
     def final_inertial(self) -> Sim3 | None:
         """At the stream's end, where the world never became metric: one last visual-inertial
-        initialisation on the current map, with no later try to confirm it, the scale taken where
+        initialisation on the last map with keyframes enough (a map lost near the end leaves a
+        young one), with no later try to confirm it, the scale taken where
         its standard error is under ``final_scale_error`` (a scale that the whole stream measured
         loosely is nearer the truth than the visual unit). Returns the similarity applied to the
         world, as :meth:`step`'s ``aligned`` (None: none)."""
@@ -464,8 +465,9 @@ class Odometry:
         if self.inertial is None or self.vi is not None or (final and not self.inertial.config.final_start):
             return None
         ic = self.inertial.config
-        ids = self._map_keyframes()
-        frames = self._init_frames()
+        start = self._last_map() if final else self.map_start
+        ids = self._map_keyframes(start)
+        frames = self._init_frames(start)
         if frames:  # tracked windows older than the oldest frame it would use are not needed again
             self._tracked = [f for f in self._tracked if f[0] >= frames[0][0]]
         if len(ids) < 2 or len(frames) < ic.init_frames or frames[-1][0] - frames[0][0] < ic.init_min_span_s:
@@ -482,7 +484,7 @@ class Odometry:
         self._map_world(G)
         self.vi = {"t_s": frames[-1][0], "frames": len(frames), "scale": init.scale,
                    "gravity_error": init.gravity_error, "initial_bias": init.bias.tolist(),
-                   "scale_sigma": init.scale_sigma, "scale_method": init.method, "at_end": final}
+                   "scale_sigma": init.scale_sigma, "scale_method": init.method, "at_end": final, "map": start}
         if final:  # no IMU states: the windows' positions are smoothed with it, in this unit (mapping.smoothing)
             return G
         for i, (_, _, k) in enumerate(frames):
@@ -528,7 +530,8 @@ class Odometry:
         ic = self.inertial.config
         index = {k: i for i, (_, _, k) in enumerate(frames) if k is not None}
         chain = list(index)
-        obs = self._observations(chain, outside=False) if len(chain) >= ic.search_keyframes else None
+        store = self.landmarks if not chain or chain[0] >= self.map_start else self.retired  # a lost map's: retired
+        obs = self._observations(chain, outside=False, landmarks=store) if len(chain) >= ic.search_keyframes else None
         if obs is None:
             return None
         ids, seen = np.unique(obs.lm, return_counts=True)
@@ -536,7 +539,7 @@ class Odometry:
             ids = ids[np.argsort(-seen, kind="stable")[:ic.search_landmarks]]
             keep = np.isin(obs.lm, ids)
             obs = Observations(obs.kf[keep], obs.lm[keep], obs.uv[keep])
-        points = {int(j): self.landmarks[int(j)] for j in ids}
+        points = {int(j): store[int(j)] for j in ids}
         bundle = replace(self.config.bundle, pixel_sigma=ic.search_pixel_sigma, iterations=ic.search_iterations)
         bias = np.concatenate([np.zeros(3), init.bias[3:]])  # the accelerometer's prior: a calibrated IMU's, not the solve's
         times = {k: self.keyframes[k].t_s for k in chain}
@@ -567,15 +570,16 @@ class Odometry:
         return replace(nearest, scale=s, velocities={i: v * (s / nearest.scale) for i, v in nearest.velocities.items()},
                        scale_sigma=found[1], method="search")
 
-    def _init_frames(self) -> list[tuple[float, np.ndarray, int | None]]:
+    def _init_frames(self, start: int | None = None) -> list[tuple[float, np.ndarray, int | None]]:
         """``(t, T_wc, keyframe id or None)`` of the current map's keyframes (bundle-adjusted)
         and of its tracked windows between them, at least ``init_frame_gap_s`` apart: the
-        initialisation needs more poses than a slow camera makes keyframes."""
+        initialisation needs more poses than a slow camera makes keyframes. ``start``: an
+        earlier map's first keyframe instead (its keyframes alone)."""
         gap = self.inertial.config.init_frame_gap_s
-        keyframes = [(self.keyframes[k].t_s, self.keyframes[k].T_wc, k) for k in self._map_keyframes()]
+        keyframes = [(self.keyframes[k].t_s, self.keyframes[k].T_wc, k) for k in self._map_keyframes(start)]
         times = np.array([t for t, _, _ in keyframes])
         frames = list(keyframes)
-        for t, T in self._tracked:
+        for t, T in (self._tracked if start in (None, self.map_start) else ()):
             if not len(times) or np.abs(times - t).min() >= gap:
                 frames.append((t, T, None))
         frames.sort(key=lambda f: f[0])
@@ -586,14 +590,30 @@ class Odometry:
             out.append(f)
         return out[-self.inertial.config.init_max_frames:]
 
-    def _map_keyframes(self) -> list[int]:
-        """The current map's keyframes, ascending (ids grow; culled ones leave gaps)."""
+    def _map_keyframes(self, start: int | None = None) -> list[int]:
+        """The current map's keyframes, ascending (ids grow; culled ones leave gaps); ``start``:
+        those of the map that began there."""
+        start = self.map_start if start is None else start
+        i = bisect.bisect_right(self._map_starts, start)
+        end = self._map_starts[i] if i < len(self._map_starts) else None
         out = []
         for k in reversed(self.keyframes):
-            if k < self.map_start:
+            if k < start:
                 break
-            out.append(k)
+            if end is None or k < end:
+                out.append(k)
         return out[::-1]
+
+    def _last_map(self) -> int:
+        """The first keyframe of the last map with keyframes enough for the initialisation
+        (``init_frames`` of them over ``init_min_span_s``): the current map, or the one before
+        where that was lost near the end; the current one where none has."""
+        ic = self.inertial.config
+        for start in reversed(self._map_starts):
+            times = [self.keyframes[k].t_s for k in self._map_keyframes(start)]
+            if len(times) >= ic.init_frames and times[-1] - times[0] >= ic.init_min_span_s:
+                return start
+        return self.map_start
 
     def _refining(self) -> bool:
         """True for the first ``refine_keyframes`` keyframes after the initialisation: while the
@@ -1266,18 +1286,20 @@ class Odometry:
             lm.pop(int(j), None)
         return [k for k in used if k not in fixed or tilt is not None]
 
-    def _observations(self, window: list[int], outside: bool = True) -> Observations | None:
+    def _observations(self, window: list[int], outside: bool = True,
+                      landmarks: dict[int, np.ndarray] | None = None) -> Observations | None:
         """The observations of the landmarks seen at least twice, one of them from ``window``;
         with ``outside``, also from keyframes near the window (keyframes of an earlier map: only
-        those that agree with this one). None when too few landmarks."""
-        lm = self.landmarks
+        those that agree with this one). ``landmarks``: the live ones unless given (a lost map's
+        own, retired: its keyframes all count). None when too few landmarks."""
+        lm = self.landmarks if landmarks is None else landmarks
         kf_rows, lm_rows, uv_rows = [], [], []
         members = set(window)
         for k, kfr in self.keyframes.items():
             if k not in members and (not outside or k < window[0] - 2 * self.config.window and k not in self._anchors):
                 continue
             sel = np.fromiter((int(j) in lm for j in kfr.ids), bool, len(kfr.ids))
-            if k < self.map_start:
+            if k < self.map_start and landmarks is None:
                 sel[np.flatnonzero(sel)[~self._agreeing(kfr, kfr.ids[sel], kfr.uv[sel])]] = False
             kf_rows.append(np.full(sel.sum(), k))
             lm_rows.append(kfr.ids[sel])

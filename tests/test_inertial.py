@@ -133,11 +133,12 @@ def test_a_gap_in_the_samples_is_not_covered():
 
 
 def _odometry_run(samples: ImuSamples | None, duration: float = 7.0, blank: tuple[float, float] = (0.0, 0.0),
-                  config: InertialConfig = InertialConfig(), drift_px: float = 0.0):
+                  config: InertialConfig = InertialConfig(), drift_px: float = 0.0, renamed_from: float = np.inf):
     """The odometry over tracks of the wall seen from the circle (20 windows a second), fed the
     IMU window by window; windows inside ``blank`` have no tracks; each track's pixel walks
-    ``drift_px`` per window at random (KLT's drift: errors correlated along a track). Returns
-    it, times, estimate, truth."""
+    ``drift_px`` per window at random (KLT's drift: errors correlated along a track); from
+    ``renamed_from`` on, the tracks are new ones (the map is lost there). Returns it, times,
+    estimate, truth."""
     rng = np.random.default_rng(1)
     X = motion.wall()
     odo = Odometry(K, inertial=None if samples is None else Inertial(config=config))
@@ -156,6 +157,8 @@ def _odometry_run(samples: ImuSamples | None, duration: float = 7.0, blank: tupl
                 uv[i] += walked[j]
         if blank[0] <= t < blank[1]:
             ids, uv = ids[:0], uv[:0]
+        if t >= renamed_from:
+            ids = ids + 1_000_000
         est.append(odo.step(t, ids, uv).T_wc)
         truth.append(T)
     return odo, times, np.stack(est), np.stack(truth)
@@ -255,6 +258,21 @@ def test_a_start_that_never_came_is_tried_once_more_at_the_streams_end():
     strict = InertialConfig(init_agreement=0.0, max_scale_error=0.0, final_scale_error=1e-6)
     none, *_ = _odometry_run(samples, config=strict)
     assert none.final_inertial() is None and none.vi is None
+
+
+def test_a_map_lost_near_the_end_leaves_the_start_to_the_map_before():
+    """The map is lost 0.3 s before the stream's end: the young map after it holds too little for
+    the start, so the end's try takes the map before (its landmarks retired by the loss), whose
+    keyframes come out metric."""
+    samples = motion.imu(4.2, bias=BIAS, noise=ImuNoise())
+    config = InertialConfig(init_agreement=0.0)
+    odo, times, _, truth = _odometry_run(samples, duration=4.0, config=config, renamed_from=3.7)
+    assert odo.vi is None and odo.counts["lost"] == 1 and odo.map_start > 0
+    assert odo.final_inertial() is not None and odo.vi["map"] == 0
+    kfs = [k for k in sorted(odo.keyframes) if k < odo.map_start]
+    est = np.stack([odo.keyframes[k].T_wc for k in kfs])
+    ref = truth[[int(np.argmin(np.abs(times - odo.keyframes[k].t_s))) for k in kfs]]
+    assert fs.ate(ref, est)["scale"] == pytest.approx(1.0, abs=0.05)
 
 
 def test_noise_ten_times_the_configured_one_does_not_break_tracking():
