@@ -443,13 +443,12 @@ class FusedReconstruction:
         after a loss that the smoothing took onto the first one's world (its own scale and offset)
         is moved there with its keyframes and their pointmaps (``keyframes.h5``, the map)."""
         odo = self.geo.odometry
-        at_end = odo.vi is not None and odo.vi["at_end"]
-        if self._steps is None or (odo.vi is not None and not at_end) or not len(rows):
+        metric = odo.metric_at_end
+        if self._steps is None or (odo.vi is not None and metric is None) or not len(rows):
             return rows
         out = np.array(rows, dtype=np.float64)
         sigma = odo.inertial.config.smooth_position_sigma * odo.unit_depth
-        out[:, 1:4] = self._steps.smooth(out[:, 0], matrices(out)[:, :3, :3], out[:, 1:4], sigma,
-                                         odo.vi["map"] if at_end else None)
+        out[:, 1:4] = self._steps.smooth(out[:, 0], matrices(out)[:, :3, :3], out[:, 1:4], sigma, metric)
         if self.fmap is not None:  # (the pose graph is done with by then: only the map's poses move)
             for start, G in self._steps.moved.items():
                 self.fmap.set_poses({k: G @ self.fmap.pose(k) for k in self.fmap.keyframes if odo.map_of(k) == start})

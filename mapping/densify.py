@@ -225,9 +225,8 @@ def correct_depth(net_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, config: 
 @functools.lru_cache(maxsize=8)
 def _own_weight(sigma_px: float) -> float:
     """A point's own weight at its pixel in :func:`_kernel_sums` (the discrete kernel's peak, normalised)."""
-    delta = np.zeros((1, 1))
-    delta[0, 0] = 1.0
-    return float(_blur(np.pad(delta, int(4 * sigma_px) + 1), sigma_px).max() * 2 * np.pi * sigma_px * sigma_px)
+    delta = np.pad(np.ones((1, 1)), int(4 * sigma_px) + 1)
+    return float(_blur(delta, sigma_px).max() * 2 * np.pi * sigma_px * sigma_px)
 
 
 def _residual_share(w: np.ndarray, w_log_z: np.ndarray, w_residual: np.ndarray, uv: np.ndarray,

@@ -1087,6 +1087,12 @@ class Odometry:
         return np.fromiter((int(j) in self.landmarks or int(j) in self.retired for j in ids), bool, len(ids))
 
     @property
+    def metric_at_end(self) -> int | None:
+        """The first keyframe of the map the stream end's visual-inertial start was solved on
+        (:meth:`final_inertial`); None without it (no start, or one while the stream ran)."""
+        return self.vi["map"] if self.vi is not None and self.vi["at_end"] else None
+
+    @property
     def map_start(self) -> int:
         """The current map's first keyframe id (the keyframes before it are earlier maps')."""
         return self._map_starts[-1]
